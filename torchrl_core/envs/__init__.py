@@ -1,0 +1,42 @@
+"""Environment factories: Meta-World v3 with point clouds, dm_control, task metadata."""
+
+from __future__ import annotations
+
+from torchrl_core.envs.metaworld import (
+    MAX_EPISODE_STEPS,
+    OBS_MODES,
+    MetaWorldGymEnv,
+    make_metaworld_env,
+)
+from torchrl_core.envs.point_cloud import (
+    DEFAULT_CROP_BOX,
+    DepthCamera,
+    crop_points,
+    farthest_point_sample,
+    unproject_depth,
+)
+from torchrl_core.envs.tasks import (
+    ALL_TASKS,
+    TASK_GROUPS,
+    TASK_INSTRUCTIONS,
+    resolve_task_name,
+    task_group,
+    task_id,
+)
+
+__all__ = [
+    "ALL_TASKS",
+    "DEFAULT_CROP_BOX",
+    "MAX_EPISODE_STEPS",
+    "OBS_MODES",
+    "TASK_GROUPS",
+    "TASK_INSTRUCTIONS",
+    "DepthCamera",
+    "MetaWorldGymEnv",
+    "crop_points",
+    "farthest_point_sample",
+    "make_metaworld_env",
+    "resolve_task_name",
+    "task_group",
+    "task_id",
+]

@@ -1,0 +1,314 @@
+"""World-frame point clouds from a MuJoCo depth camera.
+
+The recipe (DP3's, made exact): render linear depth in metres with :class:`mujoco.Renderer`,
+unproject every pixel through the pinhole model of the camera, move the points to the world
+frame, keep those inside a crop box, and reduce them to a fixed count with farthest point
+sampling (FPS). The robot can be removed with the segmentation that the depth pass draws anyway.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from typing import Literal
+
+import torchrl_core._gl  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+
+import mujoco  # isort: skip
+import numpy as np
+
+__all__ = [
+    "DEFAULT_CROP_BOX",
+    "FPS_BACKENDS",
+    "DepthCamera",
+    "crop_points",
+    "farthest_point_sample",
+    "unproject_depth",
+]
+
+# x, y, z bounds (metres, world frame) of the Meta-World workspace; z > 5 mm drops the table top.
+DEFAULT_CROP_BOX: tuple[tuple[float, float], ...] = ((-0.6, 0.6), (0.2, 1.2), (0.005, 0.8))
+
+FPS_BACKENDS = ("auto", "fpsample", "numpy", "torch")
+
+
+def unproject_depth(
+    depth: np.ndarray, fovy_deg: float, cam_pos: np.ndarray, cam_mat: np.ndarray
+) -> np.ndarray:
+    """Turns a linear depth image (metres) into world-frame points, one per pixel.
+
+    A pixel ``(u, v)`` at depth ``d`` is, in the camera frame (MuJoCo cameras look down ``-z``
+    with ``y`` up), ``[(u + .5 - cx) d / f, -(v + .5 - cy) d / f, -d]`` with
+    ``f = H / (2 tan(fovy / 2))``, ``cx = W / 2``, ``cy = H / 2``; the world point is
+    ``cam_mat @ p + cam_pos``.
+
+    Args:
+        depth: ``[H, W]`` depth in metres, row 0 at the top of the image.
+        fovy_deg: vertical field of view in degrees.
+        cam_pos: ``[3]`` camera position in the world frame.
+        cam_mat: ``[3, 3]`` (or flat ``[9]``) camera orientation in the world frame.
+
+    Returns:
+        ``[H * W, 3]`` float32 world-frame points.
+    """
+    height, width = depth.shape
+    f = 0.5 * height / np.tan(np.deg2rad(fovy_deg) / 2)
+    u = (np.arange(width, dtype=np.float64) + 0.5 - width / 2) / f
+    v = (np.arange(height, dtype=np.float64) + 0.5 - height / 2) / f
+    d = depth.astype(np.float64)
+    pts = np.empty((height, width, 3), dtype=np.float64)
+    pts[..., 0] = u[None, :] * d
+    pts[..., 1] = -v[:, None] * d
+    pts[..., 2] = -d
+    world = pts.reshape(-1, 3) @ np.asarray(cam_mat, dtype=np.float64).reshape(3, 3).T
+    world += np.asarray(cam_pos, dtype=np.float64)
+    return world.astype(np.float32)
+
+
+def crop_points(points: np.ndarray, box: Sequence[Sequence[float]]) -> np.ndarray:
+    """Boolean mask of the points inside the axis-aligned ``box`` ``((x0, x1), (y0, y1), (z0, z1))``."""
+    lo = np.asarray([b[0] for b in box], dtype=points.dtype)
+    hi = np.asarray([b[1] for b in box], dtype=points.dtype)
+    return np.all((points >= lo) & (points <= hi), axis=-1)
+
+
+def _fps_numpy(points: np.ndarray, n: int) -> np.ndarray:
+    # Plain O(N n) farthest point sampling from index 0: the reference the fast backends match.
+    idx = np.empty(n, dtype=np.int64)
+    dist = np.full(points.shape[0], np.inf)
+    last = 0
+    for i in range(n):
+        idx[i] = last
+        dist = np.minimum(dist, ((points - points[last]) ** 2).sum(-1))
+        last = int(dist.argmax())
+    return idx
+
+
+def _fps_torch(points: np.ndarray, n: int) -> np.ndarray:
+    import torch
+
+    pts = torch.as_tensor(points, dtype=torch.float64)
+    idx = torch.empty(n, dtype=torch.long)
+    dist = torch.full((pts.shape[0],), float("inf"), dtype=torch.float64)
+    last = 0
+    for i in range(n):
+        idx[i] = last
+        dist = torch.minimum(dist, ((pts - pts[last]) ** 2).sum(-1))
+        last = int(dist.argmax())
+    return idx.numpy()
+
+
+def _fps_fpsample(points: np.ndarray, n: int) -> np.ndarray:
+    import fpsample
+
+    # QuickFPS (bucketed kd-tree) is exact FPS; a fixed start makes it deterministic.
+    return fpsample.bucket_fps_kdline_sampling(points, n, h=5, start_idx=0).astype(np.int64)
+
+
+def _resolve_fps_backend(backend: str) -> str:
+    if backend not in FPS_BACKENDS:
+        raise ValueError(f"Unknown FPS backend {backend!r}; accepted: {', '.join(FPS_BACKENDS)}.")
+    if backend == "auto":
+        try:
+            import fpsample  # noqa: F401
+        except ImportError:
+            return "numpy"
+        return "fpsample"
+    return backend
+
+
+def farthest_point_sample(
+    points: np.ndarray,
+    num_points: int,
+    *,
+    backend: Literal["auto", "fpsample", "numpy", "torch"] = "auto",
+) -> np.ndarray:
+    """Indices of ``num_points`` points of ``points`` chosen by farthest point sampling.
+
+    Sampling starts at index 0, so the result is deterministic. When fewer than ``num_points``
+    points are given, all are kept and the rest repeat them cyclically (max-pooling encoders are
+    unaffected by repeats, unlike zero padding which invents points at the origin).
+
+    Args:
+        points: ``[N, 3]`` array.
+        num_points: how many indices to return (> 0).
+        backend: ``"fpsample"`` (C++ QuickFPS, ~1 ms for 2500 -> 512), ``"numpy"`` or ``"torch"``
+            (plain loops, ~20-40 ms), or ``"auto"`` (fpsample when installed).
+
+    Returns:
+        ``[num_points]`` int64 indices into ``points``.
+
+    Examples:
+        >>> pts = np.random.default_rng(0).random((1000, 3), dtype=np.float32)
+        >>> farthest_point_sample(pts, 64).shape
+        (64,)
+    """
+    if num_points <= 0:
+        raise ValueError(f"num_points must be a positive integer, got {num_points}.")
+    n_in = points.shape[0]
+    if n_in == 0:
+        raise ValueError("Cannot sample from an empty point cloud (nothing inside the crop box?).")
+    if n_in <= num_points:
+        return np.resize(np.arange(n_in, dtype=np.int64), num_points)
+    fn = {"fpsample": _fps_fpsample, "numpy": _fps_numpy, "torch": _fps_torch}
+    return fn[_resolve_fps_backend(backend)](points, num_points)
+
+
+def _robot_geom_mask(model: mujoco.MjModel, root_body: str = "base") -> np.ndarray:
+    """Boolean ``[ngeom]``: the geoms of ``root_body``'s subtree, plus the mocap body."""
+    is_robot_body = np.zeros(model.nbody, dtype=bool)
+    for b in range(model.nbody):
+        name = model.body(b).name
+        parent = model.body_parentid[b]
+        # Bodies are stored parents first, so one pass propagates the flag down the tree.
+        is_robot_body[b] = name in (root_body, "mocap") or (b > 0 and is_robot_body[parent])
+    return is_robot_body[model.geom_bodyid]
+
+
+def _make_renderer(model: mujoco.MjModel, image_size: int) -> mujoco.Renderer:
+    try:
+        return mujoco.Renderer(model, image_size, image_size)
+    except Exception as err:
+        raise RuntimeError(
+            "MuJoCo could not create an OpenGL context for offscreen rendering (MUJOCO_GL="
+            f"{os.environ.get('MUJOCO_GL')!r} when mujoco was imported). On a machine without a "
+            "display, install OSMesa (Debian: apt-get install libosmesa6) and export "
+            "MUJOCO_GL=osmesa, or MUJOCO_GL=egl with a GPU, before Python starts; or import "
+            "torchrl_core before torchrl/mujoco so it can choose for you."
+        ) from err
+
+
+class DepthCamera:
+    """Renders depth (and optionally RGB) from one MuJoCo camera and turns it into point clouds.
+
+    Owns one :class:`mujoco.Renderer`; call :meth:`close` when done (under OSMesa a renderer that
+    is garbage-collected after a newer one was created corrupts the newer one).
+
+    Args:
+        model: the MuJoCo model.
+        camera: camera name (see :attr:`camera_names`).
+        image_size: height and width of the render in pixels.
+        crop_box: world-frame ``((x0, x1), (y0, y1), (z0, z1))`` kept in the cloud.
+        hide_sites: hide site markers (Meta-World draws its goal as a site: a visible goal
+            marker would tell the policy where the goal is).
+        robot_root: name of the body whose subtree is the robot (for robot removal).
+
+    Examples:
+        >>> from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE as GO
+        >>> env = GO["reach-v3-goal-observable"](seed=0)
+        >>> cam = DepthCamera(env.model, "corner4", image_size=64)
+        >>> cloud = cam.point_cloud(env.data, num_points=128)
+        >>> cloud.shape
+        (128, 3)
+        >>> cam.close()
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        camera: str = "corner4",
+        *,
+        image_size: int = 128,
+        crop_box: Sequence[Sequence[float]] = DEFAULT_CROP_BOX,
+        hide_sites: bool = True,
+        robot_root: str = "base",
+    ) -> None:
+        names = self.camera_names(model)
+        if camera not in names:
+            raise ValueError(f"Unknown camera {camera!r}; this model has: {', '.join(names)}.")
+        if not isinstance(image_size, int) or image_size <= 0:
+            raise ValueError(f"image_size must be a positive integer, got {image_size!r}.")
+        box = np.asarray(crop_box, dtype=np.float64)
+        if box.shape != (3, 2) or np.any(box[:, 0] >= box[:, 1]):
+            raise ValueError(
+                f"crop_box must be ((x0, x1), (y0, y1), (z0, z1)) with each low < high, got {crop_box!r}."
+            )
+        self.model = model
+        self.camera = camera
+        self.image_size = image_size
+        self.crop_box = tuple(tuple(float(v) for v in b) for b in box)
+        self._cam_id = model.camera(camera).id
+        self._renderer = _make_renderer(model, image_size)
+        self._option = mujoco.MjvOption()
+        if hide_sites:
+            self._option.sitegroup[:] = 0
+        self._robot_geoms = _robot_geom_mask(model, robot_root)
+        self._seg_rgb = np.empty((image_size, image_size, 3), dtype=np.uint8)
+
+    @staticmethod
+    def camera_names(model: mujoco.MjModel) -> list[str]:
+        """Names of the cameras defined in ``model``."""
+        return [model.camera(i).name for i in range(model.ncam)]
+
+    def depth(self, data: mujoco.MjData) -> np.ndarray:
+        """``[H, W]`` float32 linear depth in metres."""
+        r = self._renderer
+        r.enable_depth_rendering()
+        r.update_scene(data, camera=self._cam_id, scene_option=self._option)
+        return r.render()
+
+    def _segment_robot(self) -> np.ndarray:
+        """``[H, W]`` bool robot mask of the frame just rendered by :meth:`depth`.
+
+        The depth pass draws every geom in a unique segmentation colour (MuJoCo does so for depth
+        accuracy), so the colour buffer already holds the segmentation: reading it back costs a
+        few milliseconds instead of a second render. Uses the renderer's context and viewport,
+        which :class:`mujoco.Renderer` keeps as private attributes.
+        """
+        r = self._renderer
+        mujoco.mjr_readPixels(self._seg_rgb, None, r._rect, r._mjr_context)
+        rgb = np.flipud(self._seg_rgb).astype(np.uint32)
+        seg = rgb[..., 0] + (rgb[..., 1] << 8) + (rgb[..., 2] << 16)  # segid + 1, 0 = background
+        scene = r.scene
+        lut = np.zeros(scene.ngeom + 1, dtype=bool)
+        geom_type = int(mujoco.mjtObj.mjOBJ_GEOM)
+        for i in range(scene.ngeom):
+            g = scene.geoms[i]
+            if g.segid >= 0 and g.objtype == geom_type and self._robot_geoms[g.objid]:
+                lut[g.segid + 1] = True
+        return lut[np.minimum(seg, scene.ngeom)]
+
+    def points(self, data: mujoco.MjData, *, remove_robot: bool = False) -> np.ndarray:
+        """All world-frame points of the current frame inside the crop box, ``[M, 3]``."""
+        depth = self.depth(data)
+        keep = depth.reshape(-1) < self.model.stat.extent * self.model.vis.map.zfar * 0.99
+        if remove_robot:
+            keep &= ~self._segment_robot().reshape(-1)
+        fovy = float(self.model.cam_fovy[self._cam_id])
+        pts = unproject_depth(depth, fovy, data.cam_xpos[self._cam_id], data.cam_xmat[self._cam_id])
+        pts = pts[keep]
+        return pts[crop_points(pts, self.crop_box)]
+
+    def point_cloud(
+        self,
+        data: mujoco.MjData,
+        num_points: int,
+        *,
+        remove_robot: bool = False,
+        fps_backend: str = "auto",
+    ) -> np.ndarray:
+        """``[num_points, 3]`` float32 world-frame cloud: crop, then farthest point sampling."""
+        pts = self.points(data, remove_robot=remove_robot)
+        return pts[farthest_point_sample(pts, num_points, backend=fps_backend)]
+
+    def rgb(self, data: mujoco.MjData) -> np.ndarray:
+        """``[H, W, 3]`` uint8 image, shadows and reflections off (4-5x faster under OSMesa)."""
+        r = self._renderer
+        r.disable_depth_rendering()
+        r.update_scene(data, camera=self._cam_id, scene_option=self._option)
+        flags = r.scene.flags
+        for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION):
+            flags[flag] = 0
+        return r.render()
+
+    def close(self) -> None:
+        """Frees the OpenGL context. Safe to call twice."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown: the GL library may be gone already
+            pass
