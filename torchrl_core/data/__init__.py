@@ -1,0 +1,45 @@
+"""Demonstrations: scripted demonstrators, generation, and on-disk datasets."""
+
+from __future__ import annotations
+
+from torchrl_core.data.dataset import (
+    DEMO_KINDS,
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    DatasetFormatError,
+    DemoDataset,
+    find_demo_datasets,
+    read_metadata,
+    write_demo_dataset,
+)
+from torchrl_core.data.demonstrators import DEMONSTRATORS, DemonstratorConfig, ScriptedDemonstrator
+from torchrl_core.data.generation import (
+    SEED_OFFSETS,
+    DemoSpec,
+    ObservationConfig,
+    default_dataset_path,
+    generate_demo_dataset,
+    generate_demos,
+    generate_task_datasets,
+)
+
+__all__ = [
+    "DEMONSTRATORS",
+    "DEMO_KINDS",
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "SEED_OFFSETS",
+    "DatasetFormatError",
+    "DemoDataset",
+    "DemoSpec",
+    "DemonstratorConfig",
+    "ObservationConfig",
+    "ScriptedDemonstrator",
+    "default_dataset_path",
+    "find_demo_datasets",
+    "generate_demo_dataset",
+    "generate_demos",
+    "generate_task_datasets",
+    "read_metadata",
+    "write_demo_dataset",
+]

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from torchrl_core.envs.dm_control import DMC_OBS_MODES, make_dmcontrol_env
 from torchrl_core.envs.metaworld import (
     MAX_EPISODE_STEPS,
+    METAWORLD_CAMERAS,
     OBS_MODES,
     MetaWorldGymEnv,
     make_metaworld_env,
@@ -27,7 +29,9 @@ from torchrl_core.envs.tasks import (
 __all__ = [
     "ALL_TASKS",
     "DEFAULT_CROP_BOX",
+    "DMC_OBS_MODES",
     "MAX_EPISODE_STEPS",
+    "METAWORLD_CAMERAS",
     "OBS_MODES",
     "TASK_GROUPS",
     "TASK_INSTRUCTIONS",
@@ -35,6 +39,7 @@ __all__ = [
     "MetaWorldGymEnv",
     "crop_points",
     "farthest_point_sample",
+    "make_dmcontrol_env",
     "make_metaworld_env",
     "resolve_task_name",
     "task_group",

@@ -15,11 +15,20 @@ from torchrl.envs.gym_like import default_info_dict_reader
 from torchrl_core.envs.point_cloud import DEFAULT_CROP_BOX, FPS_BACKENDS, DepthCamera
 from torchrl_core.envs.tasks import resolve_task_name
 
-__all__ = ["OBS_MODES", "MAX_EPISODE_STEPS", "MetaWorldGymEnv", "make_metaworld_env"]
+__all__ = [
+    "MAX_EPISODE_STEPS",
+    "METAWORLD_CAMERAS",
+    "OBS_MODES",
+    "MetaWorldGymEnv",
+    "make_metaworld_env",
+]
 
 OBS_MODES = ("point_cloud", "agent_pos", "state", "pixels", "full_state")
 """Observation modes. ``full_state`` is Meta-World's raw 39-d vector (goal included): what the
 scripted experts read, kept apart so that a policy only sees the goal when it asks for it."""
+
+METAWORLD_CAMERAS = ("topview", "corner", "corner2", "corner3", "corner4", "behindGripper", "gripperPOV")
+"""The cameras of every Meta-World v3 scene. ``corner4`` is DP3's (moved) ``corner2``."""
 
 MAX_EPISODE_STEPS = 500  # Meta-World's own horizon; stepping past it raises inside the env.
 

@@ -1,0 +1,206 @@
+"""The ``torchrl-core`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Sequence
+
+import torchrl_core
+
+_DESCRIPTION = """\
+torchrl-core: CORE (Common Outcome Regularities from action-free demonstrations) on TorchRL.
+
+Subcommands:
+  generate   generate Meta-World demonstrations (robot, action-free, failed) to disk
+  info       describe a demonstration dataset (or every dataset under a folder)
+  tasks      list the 50 Meta-World v3 tasks, their difficulty group and instruction
+
+Run `torchrl-core <subcommand> --help` for the options of each.
+"""
+
+
+def _add_generate(sub: argparse._SubParsersAction) -> None:
+    from torchrl_core.data import DEMONSTRATORS
+    from torchrl_core.envs import OBS_MODES
+
+    p = sub.add_parser(
+        "generate",
+        help="generate Meta-World demonstrations to disk",
+        description=(
+            "Roll out Meta-World's scripted experts and write one dataset per task and kind to "
+            "OUT/<task>/<kind> (TorchRL memory-mapped TensorDicts, loadable with "
+            "torchrl_core.data.DemoDataset). Kinds: robot demos (observations + actions), "
+            "action-free demos (observations only, seeds disjoint from the robot demos, "
+            "optionally from another 'embodiment'), failed demos (episodes that do not "
+            "succeed). Nothing on disk is replaced without --overwrite; an interrupted run "
+            "leaves no partial dataset."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--tasks", nargs="+", default=["drawer-open"], help="Meta-World tasks, with or without -v3, or a group: easy, medium, hard, very_hard, all")
+    p.add_argument("--robot-demos", type=int, default=10, help="robot demos per task (observations + actions)")
+    p.add_argument("--action-free-demos", type=int, default=50, help="action-free demos per task (observations only)")
+    p.add_argument("--failed-demos", type=int, default=10, help="failed demos per task (observations only)")
+    p.add_argument("--obs", nargs="+", default=["point_cloud", "agent_pos", "state"], choices=OBS_MODES, help="observation modes to store")
+    p.add_argument("--num-points", type=int, default=512, help="points per cloud")
+    p.add_argument("--camera", default="corner4", help="Meta-World camera for point clouds and pixels")
+    p.add_argument("--image-size", type=int, default=128, help="render size in pixels")
+    p.add_argument("--include-goal", action="store_true", help="add the goal position to 'state'")
+    p.add_argument("--max-episode-steps", type=int, default=300, help="episode horizon (<= 500)")
+    p.add_argument("--action-free-demonstrator", default="expert", choices=DEMONSTRATORS[:2], help="who performs the action-free demos: the expert, or a perturbed (slower, noisy) expert whose motion differs")
+    p.add_argument("--action-free-remove-robot", action="store_true", help="remove the robot arm from the action-free and failed demos' point clouds (embodiment-free observations)")
+    p.add_argument("--seed", type=int, default=0, help="base seed; each kind draws from its own disjoint seed range")
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
+    p.add_argument("--out", default="data/demos", help="output root")
+    p.add_argument("--overwrite", action="store_true", help="replace existing datasets")
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    p.set_defaults(func=_cmd_generate)
+
+
+def _expand_tasks(names: Sequence[str]) -> list[str]:
+    from torchrl_core.envs import ALL_TASKS, TASK_GROUPS, resolve_task_name
+
+    tasks: list[str] = []
+    for name in names:
+        if name == "all":
+            tasks += ALL_TASKS
+        elif name in TASK_GROUPS:
+            tasks += TASK_GROUPS[name]
+        else:
+            tasks.append(resolve_task_name(name))
+    return list(dict.fromkeys(tasks))
+
+
+def _cmd_generate(args: argparse.Namespace) -> int:
+    from torchrl_core.data import DemonstratorConfig, ObservationConfig, generate_task_datasets
+
+    for flag in ("robot_demos", "action_free_demos", "failed_demos"):
+        if getattr(args, flag) < 0:
+            raise ValueError(f"--{flag.replace('_', '-')} must be >= 0.")
+    tasks = _expand_tasks(args.tasks)
+    obs_kwargs = dict(
+        obs=tuple(args.obs),
+        num_points=args.num_points,
+        camera=args.camera,
+        image_size=args.image_size,
+        include_goal=args.include_goal,
+    )
+    observation = ObservationConfig(**obs_kwargs)
+    visual = ObservationConfig(**obs_kwargs, remove_robot=args.action_free_remove_robot)
+    counts = {
+        "robot": args.robot_demos,
+        "action_free": args.action_free_demos,
+        "failed": args.failed_demos,
+    }
+    for task in tasks:
+        paths = generate_task_datasets(
+            task,
+            args.out,
+            counts,
+            observation=observation,
+            action_free_observation=visual,
+            demonstrators={"action_free": DemonstratorConfig(kind=args.action_free_demonstrator)},
+            seed=args.seed,
+            max_episode_steps=args.max_episode_steps,
+            workers=args.workers,
+            overwrite=args.overwrite,
+            progress=not args.no_progress,
+        )
+        for kind, path in paths.items():
+            print(f"{task:<28} {kind:<12} -> {path}")
+    return 0
+
+
+def _add_info(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "info",
+        help="describe demonstration datasets",
+        description="Print the metadata summary of a dataset folder, or of every dataset under a folder.",
+    )
+    p.add_argument("path", help="a dataset folder or a root holding several")
+    p.add_argument("--json", action="store_true", help="print the full metadata as JSON")
+    p.set_defaults(func=_cmd_info)
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    from torchrl_core.data import DatasetFormatError, find_demo_datasets, read_metadata
+
+    try:
+        paths = [args.path] if read_metadata(args.path) else []
+    except DatasetFormatError:
+        paths = find_demo_datasets(args.path)
+        if not paths:
+            raise
+    for path in paths:
+        meta = read_metadata(path)
+        if args.json:
+            print(json.dumps({"path": str(path), **meta}, indent=2))
+            continue
+        lengths = meta["episode_lengths"]
+        mean_len = sum(lengths) / len(lengths) if lengths else 0
+        print(
+            f"{path}: {meta['task']} {meta['kind']}, {meta['num_episodes']} episodes, "
+            f"{meta['num_steps']} steps (mean length {mean_len:.0f}), obs={meta['observation']['obs']}, "
+            f"demonstrator={meta['demonstrator']['kind']}, seeds {meta['seeds'][:1]}..{meta['seeds'][-1:]}, "
+            f"{meta['attempts']} attempts, {meta['seconds']} s"
+        )
+    return 0
+
+
+def _add_tasks(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "tasks",
+        help="list Meta-World tasks",
+        description="List the 50 Meta-World v3 tasks with their difficulty group (Seo et al. 2022) and instruction.",
+    )
+    p.add_argument("--group", choices=["easy", "medium", "hard", "very_hard"], help="only this group")
+    p.set_defaults(func=_cmd_tasks)
+
+
+def _cmd_tasks(args: argparse.Namespace) -> int:
+    from torchrl_core.envs import ALL_TASKS, TASK_INSTRUCTIONS, task_group
+
+    for task in ALL_TASKS:
+        group = task_group(task)
+        if args.group in (None, group):
+            print(f"{task:<28} {group:<10} {TASK_INSTRUCTIONS[task]}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``torchrl-core`` argument parser."""
+    parser = argparse.ArgumentParser(
+        prog="torchrl-core",
+        description=_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=torchrl_core.__version__)
+    sub = parser.add_subparsers(dest="command", metavar="<subcommand>")
+    _add_generate(sub)
+    _add_info(sub)
+    _add_tasks(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``torchrl-core``; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    try:
+        return args.func(args)
+    except (ValueError, FileExistsError, FileNotFoundError, RuntimeError) as err:
+        print(f"torchrl-core {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"torchrl-core {args.command}: interrupted; no partial dataset was left.", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

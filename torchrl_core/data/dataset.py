@@ -1,0 +1,257 @@
+"""Demonstration datasets on disk: a memory-mapped TensorDict plus a metadata file.
+
+Layout of one dataset folder (one task, one kind of demonstration)::
+
+    <path>/metadata.json     format name and version, task, kind, seeds, observation settings
+    <path>/data/             TensorDict.memmap_ of all episodes, concatenated along time
+
+Episodes follow TorchRL's layout: the root holds step ``t``, ``"next"`` holds step ``t + 1``,
+with ``("next", "done")``, ``"step_count"`` (the time index ``t``, from 0), ``"episode"`` (the
+episode index within the dataset), ``"seed"``, ``"task_id"``, ``"episode_success"`` (the
+episode-level label on every step) and ``"episode_length"``. Robot demos carry ``"action"``
+and ``("next", "reward")``; action-free and failed demos carry neither.
+
+Writes are atomic: data go to a hidden temporary folder next to the target, which is renamed
+into place only once complete, so an interrupted run never leaves a half-written dataset.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from collections.abc import Callable, Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl import torchrl_logger
+from torchrl.data.datasets.common import BaseDatasetExperienceReplay
+from torchrl.data.replay_buffers import ImmutableDatasetWriter, Sampler, TensorStorage
+from torchrl.envs.transforms import Transform
+
+__all__ = [
+    "DEMO_KINDS",
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "DatasetFormatError",
+    "DemoDataset",
+    "find_demo_datasets",
+    "read_metadata",
+    "write_demo_dataset",
+]
+
+FORMAT_NAME = "torchrl_core.demos"
+FORMAT_VERSION = 1
+DEMO_KINDS = ("robot", "action_free", "failed")
+_METADATA = "metadata.json"
+_DATA = "data"
+
+
+class DatasetFormatError(ValueError):
+    """A path does not hold a torchrl_core demo dataset of a readable format version."""
+
+
+def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
+    """Reads and validates ``<path>/metadata.json``.
+
+    Raises:
+        FileNotFoundError: the path does not exist.
+        DatasetFormatError: the path holds something else, or another format version.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"No demo dataset at {path}: the path does not exist.")
+    meta_file = path / _METADATA
+    if not meta_file.is_file() or not (path / _DATA).is_dir():
+        raise DatasetFormatError(
+            f"{path} is not a torchrl_core demo dataset: it should hold {_METADATA} and {_DATA}/ "
+            "(written by `torchrl-core generate` or write_demo_dataset)."
+        )
+    try:
+        meta = json.loads(meta_file.read_text())
+    except json.JSONDecodeError as err:
+        raise DatasetFormatError(f"{meta_file} is not valid JSON: {err}") from err
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
+        raise DatasetFormatError(
+            f"{path} holds something else: its {_METADATA} has format "
+            f"{meta.get('format') if isinstance(meta, dict) else None!r}, expected {FORMAT_NAME!r}."
+        )
+    version = meta.get("format_version")
+    if version != FORMAT_VERSION:
+        raise DatasetFormatError(
+            f"{path} has format version {version!r}; this torchrl_core reads version "
+            f"{FORMAT_VERSION} only. Regenerate it with `torchrl-core generate ... --overwrite`."
+        )
+    return meta
+
+
+def _is_demo_dataset(path: Path) -> bool:
+    try:
+        meta = json.loads((path / _METADATA).read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    return isinstance(meta, dict) and meta.get("format") == FORMAT_NAME
+
+
+def write_demo_dataset(
+    path: str | os.PathLike,
+    episodes: TensorDictBase,
+    metadata: Mapping[str, Any],
+    *,
+    overwrite: bool = False,
+) -> Path:
+    """Writes ``episodes`` and ``metadata`` as a dataset folder at ``path``, atomically.
+
+    Args:
+        path: the dataset folder to create.
+        episodes: a ``[num_steps]`` TensorDict of concatenated episodes (see the module doc).
+        metadata: JSON-serialisable description; format name and version are added.
+        overwrite: replace an existing torchrl_core dataset at ``path``. A path holding anything
+            else is never replaced.
+
+    Returns:
+        The dataset path.
+
+    Raises:
+        FileExistsError: ``path`` exists and ``overwrite`` is false, or it holds something that
+            is not a torchrl_core dataset.
+    """
+    path = Path(path)
+    if path.exists():
+        if not overwrite:
+            raise FileExistsError(
+                f"{path} already exists; pass overwrite=True (CLI: --overwrite) to replace it."
+            )
+        if not _is_demo_dataset(path):
+            raise FileExistsError(
+                f"{path} exists and is not a torchrl_core demo dataset; refusing to replace it "
+                "even with overwrite. Choose another output path."
+            )
+    if episodes.batch_dims != 1:
+        raise ValueError(f"episodes must have one batch dimension, got {episodes.batch_size}.")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    token = uuid.uuid4().hex[:8]
+    tmp = path.parent / f".{path.name}.tmp-{token}"
+    old = path.parent / f".{path.name}.old-{token}"
+    try:
+        tmp.mkdir()
+        episodes.memmap_(tmp / _DATA)
+        meta = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, **metadata}
+        (tmp / _METADATA).write_text(json.dumps(meta, indent=2, sort_keys=True))
+        if path.exists():
+            os.replace(path, old)  # move the old dataset aside, then put the new one in place
+        os.replace(tmp, path)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(old, ignore_errors=True)
+    torchrl_logger.info(f"Wrote {episodes.shape[0]} steps to {path}")
+    return path
+
+
+def find_demo_datasets(root: str | os.PathLike) -> list[Path]:
+    """All dataset folders under ``root`` (searched recursively), sorted."""
+    root = Path(root)
+    return sorted(p.parent for p in root.rglob(_METADATA) if _is_demo_dataset(p.parent))
+
+
+class DemoDataset(BaseDatasetExperienceReplay):
+    """A demonstration dataset written by :func:`write_demo_dataset`, as a TorchRL replay buffer.
+
+    The storage is the memory-mapped TensorDict itself (nothing is copied to RAM); the writer
+    is immutable. Pass any TorchRL sampler, e.g. ``SliceSampler(slice_len=L, traj_key="episode")``
+    for windows of consecutive steps.
+
+    Args:
+        path: dataset folder.
+
+    Keyword Args:
+        batch_size: default sample size.
+        sampler: a TorchRL sampler (default: uniform over steps).
+        transform: a TorchRL transform applied at sample time.
+
+    Examples:
+        >>> ds = DemoDataset("data/demos/drawer-open-v3/robot", batch_size=32)  # doctest: +SKIP
+        >>> ds.metadata["kind"], ds.num_episodes  # doctest: +SKIP
+        ('robot', 10)
+        >>> ds.sample()["point_cloud"].shape  # doctest: +SKIP
+        torch.Size([32, 512, 3])
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        *,
+        batch_size: int | None = None,
+        sampler: Sampler | None = None,
+        transform: Transform | Callable | None = None,
+    ) -> None:
+        self.root = Path(path)
+        self.metadata = read_metadata(self.root)
+        storage = TensorStorage(TensorDict.load_memmap(self.data_path))
+        super().__init__(
+            storage=storage,
+            sampler=sampler,
+            writer=ImmutableDatasetWriter(),
+            batch_size=batch_size,
+            transform=transform,
+        )
+
+    @property
+    def data_path_root(self) -> Path:
+        return self.root
+
+    @property
+    def data_path(self) -> Path:
+        return self.root / _DATA
+
+    def _is_downloaded(self) -> bool:
+        return True  # generated locally, never downloaded
+
+    @property
+    def data(self) -> TensorDictBase:
+        """All steps, ``[num_steps]`` (memory-mapped)."""
+        return self._storage._storage
+
+    @property
+    def task(self) -> str:
+        return self.metadata["task"]
+
+    @property
+    def kind(self) -> str:
+        return self.metadata["kind"]
+
+    @property
+    def num_episodes(self) -> int:
+        return int(self.metadata["num_episodes"])
+
+    def episode(self, index: int) -> TensorDictBase:
+        """The steps of episode ``index`` (0-based, in the order they were generated)."""
+        if not 0 <= index < self.num_episodes:
+            raise IndexError(f"episode {index} out of range [0, {self.num_episodes}).")
+        starts = self.metadata["episode_starts"]
+        lengths = self.metadata["episode_lengths"]
+        return self.data[starts[index] : starts[index] + lengths[index]]
+
+    def episodes(self) -> Iterator[TensorDictBase]:
+        """Iterates over the episodes."""
+        for i in range(self.num_episodes):
+            yield self.episode(i)
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(path={str(self.root)!r}, task={self.task!r}, "
+            f"kind={self.kind!r}, episodes={self.num_episodes}, steps={len(self)})"
+        )
+
+
+def _episode_bounds(episode_ids: torch.Tensor) -> tuple[list[int], list[int]]:
+    """Start index and length of each run of equal ids in a 1-d tensor."""
+    _, counts = torch.unique_consecutive(episode_ids, return_counts=True)
+    lengths = counts.tolist()
+    starts = [0]
+    for n in lengths[:-1]:
+        starts.append(starts[-1] + n)
+    return starts, lengths

@@ -1,0 +1,428 @@
+"""Generation of Meta-World demonstrations: robot demos, action-free demos and failed demos.
+
+Each episode is one ``env.rollout`` of a :class:`ScriptedDemonstrator` from the initial state of
+its own seed. The three kinds draw their seeds from disjoint ranges (:data:`SEED_OFFSETS`), so an
+action-free demo never replays a robot demo's initial state (the authors' release overlaps the
+two). An episode is kept when its outcome matches its kind (success for ``robot`` and
+``action_free``, failure for ``failed``); the next seed is tried otherwise. Seeds are consumed in
+order and kept in order, so the dataset is the same whatever the number of worker processes.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import multiprocessing as mp
+import os
+import time
+from collections import deque
+from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl import torchrl_logger
+from tqdm.auto import tqdm
+
+import torchrl_core
+from torchrl_core.data.dataset import DEMO_KINDS, _episode_bounds, write_demo_dataset
+from torchrl_core.data.demonstrators import DemonstratorConfig, ScriptedDemonstrator
+from torchrl_core.envs.metaworld import (
+    MAX_EPISODE_STEPS,
+    METAWORLD_CAMERAS,
+    _check_obs_modes,
+    make_metaworld_env,
+)
+from torchrl_core.envs.point_cloud import DEFAULT_CROP_BOX, FPS_BACKENDS
+from torchrl_core.envs.tasks import resolve_task_name, task_id
+
+__all__ = [
+    "SEED_OFFSETS",
+    "DemoSpec",
+    "ObservationConfig",
+    "default_dataset_path",
+    "generate_demo_dataset",
+    "generate_demos",
+    "generate_task_datasets",
+]
+
+SEED_OFFSETS = {"robot": 0, "action_free": 1_000_000, "failed": 2_000_000, "eval": 10_000_000}
+"""Where each kind's seeds start (added to the user's base seed). ``eval`` is reserved for
+evaluation episodes, so no evaluation episode starts where a demonstration did."""
+
+_DEFAULT_DEMONSTRATOR = {"robot": "expert", "action_free": "expert", "failed": "stopped"}
+
+
+@dataclass
+class ObservationConfig:
+    """Observation settings of a dataset (the :func:`make_metaworld_env` arguments)."""
+
+    obs: tuple[str, ...] = ("point_cloud", "agent_pos", "state")
+    num_points: int = 512
+    camera: str = "corner4"
+    image_size: int = 128
+    remove_robot: bool = False
+    include_goal: bool = False
+    crop_box: tuple[tuple[float, float], ...] = DEFAULT_CROP_BOX
+    fps_backend: str = "auto"
+
+    def __post_init__(self) -> None:
+        # Validated here, in the parent process, so bad input fails before workers start.
+        self.obs = _check_obs_modes(self.obs)
+        self.crop_box = tuple(tuple(b) for b in self.crop_box)
+        if not isinstance(self.num_points, int) or self.num_points <= 0:
+            raise ValueError(f"num_points must be a positive integer, got {self.num_points!r}.")
+        if not isinstance(self.image_size, int) or self.image_size <= 0:
+            raise ValueError(f"image_size must be a positive integer, got {self.image_size!r}.")
+        if self.camera not in METAWORLD_CAMERAS:
+            raise ValueError(
+                f"Unknown camera {self.camera!r}; Meta-World has: {', '.join(METAWORLD_CAMERAS)}."
+            )
+        if self.fps_backend not in FPS_BACKENDS:
+            raise ValueError(
+                f"Unknown FPS backend {self.fps_backend!r}; accepted: {', '.join(FPS_BACKENDS)}."
+            )
+
+    def env_kwargs(self) -> dict[str, Any]:
+        kw = self.__dict__.copy()
+        # The demonstrators read the raw state; it is dropped again unless asked for.
+        kw["obs"] = tuple(dict.fromkeys((*self.obs, "full_state")))
+        return kw
+
+
+@dataclass
+class DemoSpec:
+    """What to generate for one task and one kind of demonstration.
+
+    Attributes:
+        task: Meta-World task.
+        kind: ``"robot"`` (observations + actions), ``"action_free"`` (observations only) or
+            ``"failed"`` (observations only, episodes that do not succeed).
+        num_episodes: episodes to keep.
+        seed: base seed; episode seeds start at ``seed + SEED_OFFSETS[kind]``.
+        observation: observation settings.
+        demonstrator: demonstrator config (default: the expert, or ``stopped`` for failed demos).
+        max_episode_steps: horizon of one episode (<= 500).
+        max_attempts: give up after this many seeds (default ``3 * num_episodes + 10``).
+    """
+
+    task: str
+    kind: str
+    num_episodes: int
+    seed: int = 0
+    observation: ObservationConfig = field(default_factory=ObservationConfig)
+    demonstrator: DemonstratorConfig | None = None
+    max_episode_steps: int = 300
+    max_attempts: int | None = None
+
+    def __post_init__(self) -> None:
+        self.task = resolve_task_name(self.task)
+        if self.kind not in DEMO_KINDS:
+            raise ValueError(f"Unknown demo kind {self.kind!r}; accepted: {', '.join(DEMO_KINDS)}.")
+        if not isinstance(self.num_episodes, int) or self.num_episodes < 0:
+            raise ValueError(f"num_episodes must be an integer >= 0, got {self.num_episodes!r}.")
+        if not 0 < self.max_episode_steps <= MAX_EPISODE_STEPS:
+            raise ValueError(
+                f"max_episode_steps must be in [1, {MAX_EPISODE_STEPS}], got {self.max_episode_steps}."
+            )
+        if self.demonstrator is None:
+            self.demonstrator = DemonstratorConfig(kind=_DEFAULT_DEMONSTRATOR[self.kind])
+        if self.max_attempts is None:
+            self.max_attempts = 3 * self.num_episodes + 10
+
+    @property
+    def first_seed(self) -> int:
+        return self.seed + SEED_OFFSETS[self.kind]
+
+
+class _EpisodeWorker:
+    """Holds one env and one demonstrator; rolls out the episode of a given seed."""
+
+    def __init__(self, spec: DemoSpec) -> None:
+        self.spec = spec
+        self.env = make_metaworld_env(
+            spec.task,
+            seed=None,
+            max_episode_steps=spec.max_episode_steps,
+            terminate_on_success=spec.kind != "failed",
+            **spec.observation.env_kwargs(),
+        )
+        self.demonstrator = ScriptedDemonstrator(spec.task, spec.demonstrator)
+
+    def __call__(self, seed: int) -> tuple[int, bool, TensorDictBase | None]:
+        spec = self.spec
+        self.demonstrator.reset(seed)
+        with torch.no_grad():
+            traj = self.env.rollout(
+                self.demonstrator.horizon(spec.max_episode_steps),
+                self.demonstrator,
+                auto_reset=False,
+                tensordict=self.env.reset(seed=seed),
+                break_when_any_done=True,
+            )
+        success = bool(traj["next", "success"][-1])
+        keep = success == (spec.kind != "failed")
+        return seed, success, (traj if keep else None)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+_WORKER: _EpisodeWorker | None = None
+
+
+def _init_process(spec: DemoSpec) -> None:
+    global _WORKER
+    torch.set_num_threads(1)  # one process per core: intra-op threads would only contend
+    _WORKER = _EpisodeWorker(spec)
+
+
+def _run_in_process(seed: int) -> tuple[int, bool, TensorDictBase | None]:
+    assert _WORKER is not None, "worker process not initialised"
+    return _WORKER(seed)
+
+
+def _finalize_episode(traj: TensorDictBase, spec: DemoSpec, index: int, seed: int) -> TensorDictBase:
+    """Adds the per-episode labels and drops what this kind of demo must not carry."""
+    n = traj.shape[0]
+    traj = traj.clone()
+    traj.set("episode", torch.full((n,), index, dtype=torch.int64))
+    traj.set("seed", torch.full((n,), seed, dtype=torch.int64))
+    traj.set("task_id", torch.full((n,), task_id(spec.task), dtype=torch.int64))
+    traj.set("episode_success", torch.full((n,), spec.kind != "failed", dtype=torch.bool))
+    traj.set("episode_length", torch.full((n,), n, dtype=torch.int64))
+    drop = [] if "full_state" in spec.observation.obs else ["full_state", ("next", "full_state")]
+    if spec.kind != "robot":
+        drop += ["action", ("next", "reward")]
+    return traj.exclude(*drop)
+
+
+def generate_demos(
+    spec: DemoSpec, *, workers: int = 1, progress: bool = True
+) -> tuple[TensorDictBase, dict[str, Any]]:
+    """Generates the episodes of ``spec``.
+
+    Args:
+        spec: what to generate.
+
+    Keyword Args:
+        workers: processes to use (one environment each); 1 runs in this process.
+        progress: show a tqdm progress bar.
+
+    Returns:
+        ``(episodes, info)``: the ``[num_steps]`` TensorDict of concatenated episodes and a dict
+        with the kept and rejected seeds, the attempt count and the wall time.
+
+    Raises:
+        RuntimeError: fewer than ``num_episodes`` episodes matched their kind within
+            ``max_attempts`` seeds.
+
+    Examples:
+        >>> spec = DemoSpec("reach", "robot", 2, observation=ObservationConfig(obs=("state",)))
+        >>> episodes, info = generate_demos(spec, progress=False)
+        >>> episodes["episode"].unique().tolist(), info["seeds"]
+        ([0, 1], [0, 1])
+    """
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}.")
+    start = time.perf_counter()
+    kept: list[TensorDictBase] = []
+    seeds: list[int] = []
+    rejected: list[int] = []
+    bar = tqdm(
+        total=spec.num_episodes,
+        desc=f"{spec.task} {spec.kind}",
+        unit="ep",
+        disable=not progress or spec.num_episodes == 0,
+    )
+
+    def accept(result: tuple[int, bool, TensorDictBase | None]) -> None:
+        seed, _, traj = result
+        if traj is None:
+            rejected.append(seed)
+        else:
+            kept.append(_finalize_episode(traj, spec, len(kept), seed))
+            seeds.append(seed)
+        bar.set_postfix(tried=len(kept) + len(rejected), refresh=False)
+        bar.update(len(kept) - bar.n)
+
+    candidates = iter(range(spec.first_seed, spec.first_seed + spec.max_attempts))
+    try:
+        if spec.num_episodes == 0:
+            pass
+        elif workers == 1:
+            worker = _EpisodeWorker(spec)
+            try:
+                for seed in candidates:
+                    accept(worker(seed))
+                    if len(kept) == spec.num_episodes:
+                        break
+            finally:
+                worker.close()
+        else:
+            _generate_parallel(spec, workers, candidates, accept, lambda: len(kept))
+    finally:
+        bar.close()
+    if len(kept) < spec.num_episodes:
+        raise RuntimeError(
+            f"Only {len(kept)} of {spec.num_episodes} {spec.kind} episodes of {spec.task} "
+            f"matched their kind in {spec.max_attempts} seeds; raise max_attempts or change "
+            "the demonstrator."
+        )
+    info = {
+        "seeds": seeds,
+        "rejected_seeds": rejected,
+        "attempts": len(seeds) + len(rejected),
+        "seconds": round(time.perf_counter() - start, 2),
+    }
+    episodes = torch.cat(kept) if kept else TensorDict({}, batch_size=[0])
+    return episodes, info
+
+
+def _generate_parallel(spec, workers, candidates, accept, num_kept) -> None:
+    # Keep a window of seeds in flight but consume results in seed order, so the kept set is
+    # exactly what a single process would keep.
+    ctx = mp.get_context("spawn")  # fork would copy this process's OpenGL/threads state
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_process, initargs=(spec,)) as pool:
+        window: deque[Future] = deque()
+        try:
+            while True:
+                while len(window) < 2 * workers:
+                    seed = next(candidates, None)
+                    if seed is None:
+                        break
+                    window.append(pool.submit(_run_in_process, seed))
+                if not window:
+                    return
+                accept(window.popleft().result())
+                if num_kept() == spec.num_episodes:
+                    return
+        finally:
+            for fut in window:
+                fut.cancel()
+
+
+def _versions() -> dict[str, str]:
+    out = {"torchrl_core": torchrl_core.__version__}
+    for pkg in ("torch", "torchrl", "tensordict", "metaworld", "mujoco"):
+        try:
+            out[pkg] = importlib.metadata.version(pkg)
+        except importlib.metadata.PackageNotFoundError:
+            out[pkg] = "unknown"
+    return out
+
+
+def generate_demo_dataset(
+    spec: DemoSpec,
+    path: str | os.PathLike,
+    *,
+    workers: int = 1,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> Path:
+    """Generates the episodes of ``spec`` and writes them as a dataset folder at ``path``.
+
+    The target is checked before any work starts, and written atomically at the end.
+
+    Returns:
+        The dataset path; load it with :class:`~torchrl_core.data.DemoDataset`.
+    """
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(
+            f"{path} already exists; pass overwrite=True (CLI: --overwrite) to replace it."
+        )
+    episodes, info = generate_demos(spec, workers=workers, progress=progress)
+    starts, lengths = _episode_bounds(episodes["episode"]) if episodes.numel() else ([], [])
+    metadata = {
+        "task": spec.task,
+        "task_id": task_id(spec.task),
+        "kind": spec.kind,
+        "num_episodes": spec.num_episodes,
+        "num_steps": int(episodes.shape[0]),
+        "episode_starts": starts,
+        "episode_lengths": lengths,
+        "base_seed": spec.seed,
+        "seed_offset": SEED_OFFSETS[spec.kind],
+        "max_episode_steps": spec.max_episode_steps,
+        "terminate_on_success": spec.kind != "failed",
+        "observation": {**spec.observation.__dict__},
+        "demonstrator": spec.demonstrator.to_dict(),
+        "has_actions": spec.kind == "robot",
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "versions": _versions(),
+        **info,
+    }
+    torchrl_logger.info(
+        f"{spec.task} {spec.kind}: kept {spec.num_episodes} of {info['attempts']} episodes "
+        f"in {info['seconds']} s"
+    )
+    return write_demo_dataset(path, episodes, metadata, overwrite=overwrite)
+
+
+def default_dataset_path(root: str | os.PathLike, task: str, kind: str) -> Path:
+    """``<root>/<task>/<kind>``: where the CLI puts each dataset."""
+    return Path(root) / resolve_task_name(task) / kind
+
+
+def generate_task_datasets(
+    task: str,
+    root: str | os.PathLike,
+    counts: dict[str, int],
+    *,
+    observation: ObservationConfig | None = None,
+    demonstrators: dict[str, DemonstratorConfig] | None = None,
+    action_free_observation: ObservationConfig | None = None,
+    seed: int = 0,
+    max_episode_steps: int = 300,
+    workers: int = 1,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> dict[str, Path]:
+    """Generates the robot, action-free and failed datasets of one task under ``root``.
+
+    Args:
+        task: Meta-World task.
+        root: output root; datasets go to ``<root>/<task>/<kind>``.
+        counts: episodes per kind, e.g. ``{"robot": 10, "action_free": 50, "failed": 10}``.
+
+    Keyword Args:
+        observation: observation settings of the robot demos (and of the others by default).
+        demonstrators: demonstrator per kind (defaults: expert, expert, stopped).
+        action_free_observation: observation settings of the action-free and failed demos
+            (e.g. ``remove_robot=True`` for an embodiment-free view).
+        seed, max_episode_steps, workers, overwrite, progress: as in :func:`generate_demo_dataset`.
+
+    Returns:
+        kind -> dataset path, for the kinds with a positive count.
+    """
+    observation = observation or ObservationConfig()
+    visual = action_free_observation or observation
+    demonstrators = demonstrators or {}
+    specs = {
+        kind: DemoSpec(
+            task,
+            kind,
+            n,
+            seed=seed,
+            observation=observation if kind == "robot" else visual,
+            demonstrator=demonstrators.get(kind),
+            max_episode_steps=max_episode_steps,
+        )
+        for kind, n in counts.items()
+        if n > 0
+    }
+    paths = {kind: default_dataset_path(root, task, kind) for kind in specs}
+    clash = [str(p) for p in paths.values() if p.exists()]
+    if clash and not overwrite:
+        # Refuse before generating anything, rather than after minutes of work.
+        raise FileExistsError(
+            f"{', '.join(clash)} already exist(s); pass overwrite=True (CLI: --overwrite)."
+        )
+    for kind, spec in specs.items():
+        generate_demo_dataset(
+            spec, paths[kind], workers=workers, overwrite=overwrite, progress=progress
+        )
+    return paths
