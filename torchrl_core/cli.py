@@ -40,20 +40,58 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--tasks", nargs="+", default=["drawer-open"], help="Meta-World tasks, with or without -v3, or a group: easy, medium, hard, very_hard, all")
-    p.add_argument("--robot-demos", type=int, default=10, help="robot demos per task (observations + actions)")
-    p.add_argument("--action-free-demos", type=int, default=50, help="action-free demos per task (observations only)")
-    p.add_argument("--failed-demos", type=int, default=10, help="failed demos per task (observations only)")
-    p.add_argument("--obs", nargs="+", default=["point_cloud", "agent_pos", "state"], choices=OBS_MODES, help="observation modes to store")
+    p.add_argument(
+        "--tasks",
+        nargs="+",
+        default=["drawer-open"],
+        help="Meta-World tasks, with or without -v3, or a group: easy, medium, hard, very_hard, all",
+    )
+    p.add_argument(
+        "--robot-demos", type=int, default=10, help="robot demos per task (observations + actions)"
+    )
+    p.add_argument(
+        "--action-free-demos",
+        type=int,
+        default=50,
+        help="action-free demos per task (observations only)",
+    )
+    p.add_argument(
+        "--failed-demos", type=int, default=10, help="failed demos per task (observations only)"
+    )
+    p.add_argument(
+        "--obs",
+        nargs="+",
+        default=["point_cloud", "agent_pos", "state"],
+        choices=OBS_MODES,
+        help="observation modes to store",
+    )
     p.add_argument("--num-points", type=int, default=512, help="points per cloud")
-    p.add_argument("--camera", default="corner4", help="Meta-World camera for point clouds and pixels")
+    p.add_argument(
+        "--camera", default="corner4", help="Meta-World camera for point clouds and pixels"
+    )
     p.add_argument("--image-size", type=int, default=128, help="render size in pixels")
     p.add_argument("--include-goal", action="store_true", help="add the goal position to 'state'")
     p.add_argument("--max-episode-steps", type=int, default=300, help="episode horizon (<= 500)")
-    p.add_argument("--action-free-demonstrator", default="expert", choices=DEMONSTRATORS[:2], help="who performs the action-free demos: the expert, or a perturbed (slower, noisy) expert whose motion differs")
-    p.add_argument("--action-free-remove-robot", action="store_true", help="remove the robot arm from the action-free and failed demos' point clouds (embodiment-free observations)")
-    p.add_argument("--seed", type=int, default=0, help="base seed; each kind draws from its own disjoint seed range")
-    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
+    p.add_argument(
+        "--action-free-demonstrator",
+        default="expert",
+        choices=DEMONSTRATORS[:2],
+        help="who performs the action-free demos: the expert, or a perturbed (slower, noisy) expert whose motion differs",
+    )
+    p.add_argument(
+        "--action-free-remove-robot",
+        action="store_true",
+        help="remove the robot arm from the action-free and failed demos' point clouds (embodiment-free observations)",
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="base seed; each kind draws from its own disjoint seed range",
+    )
+    p.add_argument(
+        "--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes"
+    )
     p.add_argument("--out", default="data/demos", help="output root")
     p.add_argument("--overwrite", action="store_true", help="replace existing datasets")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
@@ -156,7 +194,9 @@ def _add_tasks(sub: argparse._SubParsersAction) -> None:
         help="list Meta-World tasks",
         description="List the 50 Meta-World v3 tasks with their difficulty group (Seo et al. 2022) and instruction.",
     )
-    p.add_argument("--group", choices=["easy", "medium", "hard", "very_hard"], help="only this group")
+    p.add_argument(
+        "--group", choices=["easy", "medium", "hard", "very_hard"], help="only this group"
+    )
     p.set_defaults(func=_cmd_tasks)
 
 
@@ -198,7 +238,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"torchrl-core {args.command}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"torchrl-core {args.command}: interrupted; no partial dataset was left.", file=sys.stderr)
+        print(
+            f"torchrl-core {args.command}: interrupted; no partial dataset was left.",
+            file=sys.stderr,
+        )
         return 130
 
 

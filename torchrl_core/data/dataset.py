@@ -138,7 +138,7 @@ def write_demo_dataset(
     old = path.parent / f".{path.name}.old-{token}"
     try:
         tmp.mkdir()
-        episodes.memmap_(tmp / _DATA)
+        episodes.memmap(tmp / _DATA, copy_existing=True)  # a copy: the caller keeps its own
         meta = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, **metadata}
         (tmp / _METADATA).write_text(json.dumps(meta, indent=2, sort_keys=True))
         if path.exists():

@@ -184,7 +184,9 @@ def _run_in_process(seed: int) -> tuple[int, bool, TensorDictBase | None]:
     return _WORKER(seed)
 
 
-def _finalize_episode(traj: TensorDictBase, spec: DemoSpec, index: int, seed: int) -> TensorDictBase:
+def _finalize_episode(
+    traj: TensorDictBase, spec: DemoSpec, index: int, seed: int
+) -> TensorDictBase:
     """Adds the per-episode labels and drops what this kind of demo must not carry."""
     n = traj.shape[0]
     traj = traj.clone()
@@ -285,7 +287,9 @@ def _generate_parallel(spec, workers, candidates, accept, num_kept) -> None:
     # Keep a window of seeds in flight but consume results in seed order, so the kept set is
     # exactly what a single process would keep.
     ctx = mp.get_context("spawn")  # fork would copy this process's OpenGL/threads state
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_process, initargs=(spec,)) as pool:
+    with ProcessPoolExecutor(
+        workers, mp_context=ctx, initializer=_init_process, initargs=(spec,)
+    ) as pool:
         window: deque[Future] = deque()
         try:
             while True:

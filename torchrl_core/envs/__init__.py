@@ -44,4 +44,5 @@ __all__ = [
     "resolve_task_name",
     "task_group",
     "task_id",
+    "unproject_depth",
 ]

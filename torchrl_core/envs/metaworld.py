@@ -12,7 +12,12 @@ from torchrl.data import Categorical, Composite
 from torchrl.envs import GymWrapper, RenameTransform, StepCounter, TransformedEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 
-from torchrl_core.envs.point_cloud import DEFAULT_CROP_BOX, FPS_BACKENDS, DepthCamera
+from torchrl_core.envs.point_cloud import (
+    DEFAULT_CROP_BOX,
+    FPS_BACKENDS,
+    DepthCamera,
+    check_crop_box,
+)
 from torchrl_core.envs.tasks import resolve_task_name
 
 __all__ = [
@@ -117,6 +122,7 @@ class MetaWorldGymEnv(gymnasium.Env):
                 raise ValueError(f"Unknown camera {camera!r}; Meta-World has: {', '.join(names)}.")
             if not isinstance(image_size, int) or image_size <= 0:
                 raise ValueError(f"image_size must be a positive integer, got {image_size!r}.")
+            crop_box = check_crop_box(crop_box)
         self.camera = camera
         self.image_size = image_size
         self.crop_box = crop_box

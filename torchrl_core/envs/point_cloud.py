@@ -12,7 +12,7 @@ import os
 from collections.abc import Sequence
 from typing import Literal
 
-import torchrl_core._gl  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+from torchrl_core._gl import ensure_offscreen_gl  # (sets MUJOCO_GL before mujoco is imported)
 
 import mujoco  # isort: skip
 import numpy as np
@@ -21,6 +21,7 @@ __all__ = [
     "DEFAULT_CROP_BOX",
     "FPS_BACKENDS",
     "DepthCamera",
+    "check_crop_box",
     "crop_points",
     "farthest_point_sample",
     "unproject_depth",
@@ -65,6 +66,23 @@ def unproject_depth(
     return world.astype(np.float32)
 
 
+def check_crop_box(crop_box: Sequence[Sequence[float]]) -> tuple[tuple[float, float], ...]:
+    """Validates ``((x0, x1), (y0, y1), (z0, z1))`` (each low < high) and returns it as floats.
+
+    Raises:
+        ValueError: if ``crop_box`` is not three finite (low, high) pairs with low < high.
+    """
+    try:
+        box = np.asarray(crop_box, dtype=np.float64)
+    except (TypeError, ValueError):
+        box = None
+    if box is None or box.shape != (3, 2) or not np.all(box[:, 0] < box[:, 1]):
+        raise ValueError(
+            f"crop_box must be ((x0, x1), (y0, y1), (z0, z1)) with each low < high, got {crop_box!r}."
+        )
+    return tuple((float(lo), float(hi)) for lo, hi in box)
+
+
 def crop_points(points: np.ndarray, box: Sequence[Sequence[float]]) -> np.ndarray:
     """Boolean mask of the points inside the axis-aligned ``box`` ``((x0, x1), (y0, y1), (z0, z1))``."""
     lo = np.asarray([b[0] for b in box], dtype=points.dtype)
@@ -98,11 +116,21 @@ def _fps_torch(points: np.ndarray, n: int) -> np.ndarray:
     return idx.numpy()
 
 
+_FPSAMPLE_TREE_HEIGHT = 5
+
+
 def _fps_fpsample(points: np.ndarray, n: int) -> np.ndarray:
     import fpsample
 
-    # QuickFPS (bucketed kd-tree) is exact FPS; a fixed start makes it deterministic.
-    return fpsample.bucket_fps_kdline_sampling(points, n, h=5, start_idx=0).astype(np.int64)
+    if points.shape[0] < 2**_FPSAMPLE_TREE_HEIGHT:
+        # QuickFPS asserts that the cloud fills a tree of 2**h buckets; tiny clouds take the
+        # plain C++ loop (which starts at index 0, like the numpy reference).
+        return fpsample.fps_sampling(points, n, start_idx=0).astype(np.int64)
+    # QuickFPS (bucketed kd-tree) is exact FPS and deterministic, but fpsample (1.0.2) reads
+    # start_idx in its kd-tree order: the first sample is a fixed point, not index 0.
+    return fpsample.bucket_fps_kdline_sampling(
+        points, n, h=_FPSAMPLE_TREE_HEIGHT, start_idx=0
+    ).astype(np.int64)
 
 
 def _resolve_fps_backend(backend: str) -> str:
@@ -125,7 +153,9 @@ def farthest_point_sample(
 ) -> np.ndarray:
     """Indices of ``num_points`` points of ``points`` chosen by farthest point sampling.
 
-    Sampling starts at index 0, so the result is deterministic. When fewer than ``num_points``
+    Every backend is exact (greedy) FPS and deterministic. ``"numpy"`` and ``"torch"`` start at
+    index 0 and agree exactly; ``"fpsample"`` starts at a point fixed by its kd-tree (not index 0),
+    so its indices differ from theirs while covering the cloud as well. When fewer than ``num_points``
     points are given, all are kept and the rest repeat them cyclically (max-pooling encoders are
     unaffected by repeats, unlike zero padding which invents points at the origin).
 
@@ -166,6 +196,7 @@ def _robot_geom_mask(model: mujoco.MjModel, root_body: str = "base") -> np.ndarr
 
 
 def _make_renderer(model: mujoco.MjModel, image_size: int) -> mujoco.Renderer:
+    ensure_offscreen_gl()
     try:
         return mujoco.Renderer(model, image_size, image_size)
     except Exception as err:
@@ -218,15 +249,10 @@ class DepthCamera:
             raise ValueError(f"Unknown camera {camera!r}; this model has: {', '.join(names)}.")
         if not isinstance(image_size, int) or image_size <= 0:
             raise ValueError(f"image_size must be a positive integer, got {image_size!r}.")
-        box = np.asarray(crop_box, dtype=np.float64)
-        if box.shape != (3, 2) or np.any(box[:, 0] >= box[:, 1]):
-            raise ValueError(
-                f"crop_box must be ((x0, x1), (y0, y1), (z0, z1)) with each low < high, got {crop_box!r}."
-            )
         self.model = model
         self.camera = camera
         self.image_size = image_size
-        self.crop_box = tuple(tuple(float(v) for v in b) for b in box)
+        self.crop_box = check_crop_box(crop_box)
         self._cam_id = model.camera(camera).id
         self._renderer = _make_renderer(model, image_size)
         self._option = mujoco.MjvOption()
