@@ -128,7 +128,9 @@ class ScriptedDemonstrator(TensorDictModuleBase):
             if steps is None
             else steps.reshape(-1).cpu().numpy()
         )
-        actions = np.stack([self._act(o, int(s)) for o, s in zip(flat_obs, flat_steps)])
+        actions = np.stack(
+            [self._act(o, int(s)) for o, s in zip(flat_obs, flat_steps, strict=True)]
+        )
         action = torch.as_tensor(actions, device=obs.device).reshape(*obs.shape[:-1], 4)
         tensordict.set("action", action)
         return tensordict
