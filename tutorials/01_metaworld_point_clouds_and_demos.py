@@ -104,7 +104,7 @@ paths = {
 # ``DemoDataset`` is a TorchRL replay buffer over the memory-mapped data. With a ``SliceSampler`` it
 # yields windows of consecutive steps that never cross an episode boundary.
 
-for kind, path in paths.items():
+for path in paths.values():
     ds = DemoDataset(path, batch_size=4 * 8, sampler=SliceSampler(slice_len=8, traj_key="episode"))
     window = ds.sample().reshape(4, 8)
     print(
