@@ -67,7 +67,9 @@ class TestUnprojection:
         far = model.stat.extent * model.vis.map.zfar * 0.99
         rows, cols = np.nonzero(depth < far)
         assert len(rows) > 0.5 * SIZE * SIZE  # the table fills most of the view
-        pts = unproject_depth(depth, float(model.cam_fovy[cid]), data.cam_xpos[cid], data.cam_xmat[cid])
+        pts = unproject_depth(
+            depth, float(model.cam_fovy[cid]), data.cam_xpos[cid], data.cam_xmat[cid]
+        )
         pts = pts.reshape(SIZE, SIZE, 3)
 
         f = 0.5 * SIZE / np.tan(np.deg2rad(model.cam_fovy[cid]) / 2)

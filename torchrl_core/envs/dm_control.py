@@ -166,9 +166,7 @@ def make_dmcontrol_env(
             camera_id=camera_id,
             render_kwargs={"height": image_size, "width": image_size},
         )
-    base = _DMControlEnv(
-        domain, task, _seed=seed, frame_skip=frame_skip, device=device, **kwargs
-    )
+    base = _DMControlEnv(domain, task, _seed=seed, frame_skip=frame_skip, device=device, **kwargs)
     env = TransformedEnv(base, DoubleToFloat())
     if "state" in modes:
         state_keys = [k for k in base.observation_spec.keys() if k != "pixels"]

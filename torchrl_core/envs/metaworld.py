@@ -32,7 +32,15 @@ OBS_MODES = ("point_cloud", "agent_pos", "state", "pixels", "full_state")
 """Observation modes. ``full_state`` is Meta-World's raw 39-d vector (goal included): what the
 scripted experts read, kept apart so that a policy only sees the goal when it asks for it."""
 
-METAWORLD_CAMERAS = ("topview", "corner", "corner2", "corner3", "corner4", "behindGripper", "gripperPOV")
+METAWORLD_CAMERAS = (
+    "topview",
+    "corner",
+    "corner2",
+    "corner3",
+    "corner4",
+    "behindGripper",
+    "gripperPOV",
+)
 """The cameras of every Meta-World v3 scene. ``corner4`` is DP3's (moved) ``corner2``."""
 
 MAX_EPISODE_STEPS = 500  # Meta-World's own horizon; stepping past it raises inside the env.
@@ -167,7 +175,11 @@ class MetaWorldGymEnv(gymnasium.Env):
                 )
             elif mode == "agent_pos":
                 out[mode] = np.concatenate(
-                    [mw.tcp_center, mw._get_site_pos("rightEndEffector"), mw._get_site_pos("leftEndEffector")]
+                    [
+                        mw.get_endeff_pos(),  # the hand body, as DP3
+                        mw._get_site_pos("rightEndEffector"),
+                        mw._get_site_pos("leftEndEffector"),
+                    ]
                 ).astype(np.float32)
             elif mode == "state":
                 parts = [raw[:_STATE_DIM]] + ([raw[_GOAL_SLICE]] if self.include_goal else [])
@@ -233,7 +245,7 @@ def make_metaworld_env(
 
     - ``"point_cloud"``: ``[num_points, 3]`` world-frame cloud (depth render -> unprojection ->
       crop box -> farthest point sampling), optionally without the robot arm;
-    - ``"agent_pos"``: ``[9]`` end-effector (finger centre) xyz and both fingertips' xyz;
+    - ``"agent_pos"``: ``[9]`` end-effector (hand) xyz and both fingertips' xyz;
     - ``"state"``: ``[18]`` object-centric state (hand, gripper, two objects' pose), ``[21]``
       with the goal position when ``include_goal=True``;
     - ``"pixels"``: ``[image_size, image_size, 3]`` uint8 RGB from the same camera;
