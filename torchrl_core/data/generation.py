@@ -35,7 +35,7 @@ from torchrl_core.envs.metaworld import (
     _check_obs_modes,
     make_metaworld_env,
 )
-from torchrl_core.envs.point_cloud import DEFAULT_CROP_BOX, FPS_BACKENDS
+from torchrl_core.envs.point_cloud import DEFAULT_CROP_BOX, FPS_BACKENDS, check_crop_box
 from torchrl_core.envs.tasks import resolve_task_name, task_id
 
 __all__ = [
@@ -71,7 +71,7 @@ class ObservationConfig:
     def __post_init__(self) -> None:
         # Validated here, in the parent process, so bad input fails before workers start.
         self.obs = _check_obs_modes(self.obs)
-        self.crop_box = tuple(tuple(b) for b in self.crop_box)
+        self.crop_box = check_crop_box(self.crop_box)
         if not isinstance(self.num_points, int) or self.num_points <= 0:
             raise ValueError(f"num_points must be a positive integer, got {self.num_points!r}.")
         if not isinstance(self.image_size, int) or self.image_size <= 0:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 from collections.abc import Sequence
 from typing import Any
 
@@ -133,6 +134,10 @@ def make_dmcontrol_env(
         (torch.Size([3, 17]), torch.Size([3, 64, 64, 3]))
         >>> env.close()
     """
+    if importlib.util.find_spec("dm_control") is None:
+        raise ImportError(
+            "make_dmcontrol_env needs dm_control: pip install 'torchrl-core[dmc]' (or dm-control)."
+        )
     available = _available()
     if domain not in available:
         raise ValueError(
