@@ -6,5 +6,5 @@ set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 source "$ROOT/scripts/setup.sh"
 cd "$ROOT"
-torchrl-core generate --out data/demos "$@"
+torchrl-core generate --out data/demos --resume "$@"
 torchrl-core info data/demos

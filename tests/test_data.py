@@ -261,6 +261,23 @@ def test_task_datasets_refuse_before_working(tmp_path):
         generate_task_datasets("reach", tmp_path, counts, observation=STATE, progress=False)
 
 
+def test_resume_keeps_complete_datasets(tmp_path):
+    first = generate_task_datasets(
+        "reach", tmp_path, {"robot": 1}, observation=STATE, progress=False
+    )
+    stamp = (first["robot"] / "metadata.json").stat().st_mtime_ns
+    counts = {"robot": 1, "action_free": 1}
+    paths = generate_task_datasets(
+        "reach", tmp_path, counts, observation=STATE, resume=True, progress=False
+    )
+    assert (paths["robot"] / "metadata.json").stat().st_mtime_ns == stamp  # kept, not redone
+    assert read_metadata(paths["action_free"])["kind"] == "action_free"
+    with pytest.raises(FileExistsError, match="differs in: num_episodes"):
+        generate_task_datasets(
+            "reach", tmp_path, {"robot": 2}, observation=STATE, resume=True, progress=False
+        )
+
+
 def test_parallel_generation_matches_serial(tmp_path):
     spec = DemoSpec("reach", "robot", 4, observation=SMALL_PC)
     serial, s_info = generate_demos(spec, workers=1, progress=False)

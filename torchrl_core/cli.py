@@ -94,6 +94,11 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", default="data/demos", help="output root")
     p.add_argument("--overwrite", action="store_true", help="replace existing datasets")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep existing datasets made with the same settings (e.g. after an interruption) and generate the rest",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.set_defaults(func=_cmd_generate)
 
@@ -145,6 +150,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
             max_episode_steps=args.max_episode_steps,
             workers=args.workers,
             overwrite=args.overwrite,
+            resume=args.resume,
             progress=not args.no_progress,
         )
         for kind, path in paths.items():

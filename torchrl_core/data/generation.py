@@ -11,6 +11,7 @@ order and kept in order, so the dataset is the same whatever the number of worke
 from __future__ import annotations
 
 import importlib.metadata
+import json
 import multiprocessing as mp
 import os
 import time
@@ -27,7 +28,12 @@ from torchrl import torchrl_logger
 from tqdm.auto import tqdm
 
 import torchrl_core
-from torchrl_core.data.dataset import DEMO_KINDS, _episode_bounds, write_demo_dataset
+from torchrl_core.data.dataset import (
+    DEMO_KINDS,
+    _episode_bounds,
+    read_metadata,
+    write_demo_dataset,
+)
 from torchrl_core.data.demonstrators import DemonstratorConfig, ScriptedDemonstrator
 from torchrl_core.envs.metaworld import (
     MAX_EPISODE_STEPS,
@@ -341,19 +347,13 @@ def generate_demo_dataset(
     episodes, info = generate_demos(spec, workers=workers, progress=progress)
     starts, lengths = _episode_bounds(episodes["episode"]) if episodes.numel() else ([], [])
     metadata = {
-        "task": spec.task,
         "task_id": task_id(spec.task),
-        "kind": spec.kind,
-        "num_episodes": spec.num_episodes,
         "num_steps": int(episodes.shape[0]),
         "episode_starts": starts,
         "episode_lengths": lengths,
-        "base_seed": spec.seed,
         "seed_offset": SEED_OFFSETS[spec.kind],
-        "max_episode_steps": spec.max_episode_steps,
+        **_settings(spec),
         "terminate_on_success": spec.kind != "failed",
-        "observation": {**spec.observation.__dict__},
-        "demonstrator": spec.demonstrator.to_dict(),
         "has_actions": spec.kind == "robot",
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "versions": _versions(),
@@ -364,6 +364,34 @@ def generate_demo_dataset(
         f"in {info['seconds']} s"
     )
     return write_demo_dataset(path, episodes, metadata, overwrite=overwrite)
+
+
+def _settings(spec: DemoSpec) -> dict[str, Any]:
+    """The metadata entries that decide a dataset's content, JSON-normalised."""
+    return json.loads(
+        json.dumps(
+            {
+                "task": spec.task,
+                "kind": spec.kind,
+                "num_episodes": spec.num_episodes,
+                "base_seed": spec.seed,
+                "max_episode_steps": spec.max_episode_steps,
+                "observation": spec.observation.__dict__,
+                "demonstrator": spec.demonstrator.to_dict(),
+            }
+        )
+    )
+
+
+def _check_same_settings(spec: DemoSpec, path: Path) -> None:
+    meta = read_metadata(path)
+    wanted = _settings(spec)
+    differ = [k for k, v in wanted.items() if meta.get(k) != v]
+    if differ:
+        raise FileExistsError(
+            f"{path} exists but was generated with other settings (differs in: "
+            f"{', '.join(differ)}); pass overwrite=True (CLI: --overwrite) to regenerate it."
+        )
 
 
 def default_dataset_path(root: str | os.PathLike, task: str, kind: str) -> Path:
@@ -383,6 +411,7 @@ def generate_task_datasets(
     max_episode_steps: int = 300,
     workers: int = 1,
     overwrite: bool = False,
+    resume: bool = False,
     progress: bool = True,
 ) -> dict[str, Path]:
     """Generates the robot, action-free and failed datasets of one task under ``root``.
@@ -398,6 +427,8 @@ def generate_task_datasets(
         action_free_observation: observation settings of the action-free and failed demos
             (e.g. ``remove_robot=True`` for an embodiment-free view).
         seed, max_episode_steps, workers, overwrite, progress: as in :func:`generate_demo_dataset`.
+        resume: keep the datasets that already exist with the same settings and generate the
+            others (after an interruption); an existing dataset with other settings is an error.
 
     Returns:
         kind -> dataset path, for the kinds with a positive count.
@@ -419,13 +450,22 @@ def generate_task_datasets(
         if n > 0
     }
     paths = {kind: default_dataset_path(root, task, kind) for kind in specs}
-    clash = [str(p) for p in paths.values() if p.exists()]
+    todo = dict(specs)
+    if resume:
+        # Keep what an earlier (possibly interrupted) run completed with the same settings.
+        for kind, spec in specs.items():
+            if paths[kind].exists() and not overwrite:
+                _check_same_settings(spec, paths[kind])
+                todo.pop(kind)
+                torchrl_logger.info(f"{paths[kind]} is complete with these settings: kept")
+    clash = [str(paths[k]) for k in todo if paths[k].exists()]
     if clash and not overwrite:
         # Refuse before generating anything, rather than after minutes of work.
         raise FileExistsError(
-            f"{', '.join(clash)} already exist(s); pass overwrite=True (CLI: --overwrite)."
+            f"{', '.join(clash)} already exist(s); pass overwrite=True (CLI: --overwrite), or "
+            "resume=True (CLI: --resume) to keep complete datasets generated with the same settings."
         )
-    for kind, spec in specs.items():
+    for kind, spec in todo.items():
         generate_demo_dataset(
             spec, paths[kind], workers=workers, overwrite=overwrite, progress=progress
         )
