@@ -22,8 +22,22 @@ from torchrl_core.data.generation import (
     generate_demos,
     generate_task_datasets,
 )
+from torchrl_core.data.terminal_sampler import (
+    DEFAULT_TERMINAL_WINDOW,
+    NEGATIVE_SOURCES,
+    ContrastiveBatchTransform,
+    TerminalContrastiveSampler,
+    build_outcome_frames,
+    make_terminal_contrastive_buffer,
+)
 
 __all__ = [
+    "DEFAULT_TERMINAL_WINDOW",
+    "NEGATIVE_SOURCES",
+    "ContrastiveBatchTransform",
+    "TerminalContrastiveSampler",
+    "build_outcome_frames",
+    "make_terminal_contrastive_buffer",
     "DEMONSTRATORS",
     "DEMO_KINDS",
     "FORMAT_NAME",

@@ -1,0 +1,357 @@
+"""Stage-I samples: terminal anchors, positives and negatives, and auxiliary-head targets.
+
+CORE's Stage I (paper, Sec. "Stage I", equations 1-3) contrasts observations from the *terminal
+windows* of successful demos (the last ``w`` observations) against negatives from three sources:
+non-terminal observations, terminal observations of failed demos, and successful terminal
+observations of other tasks. This module turns demo datasets into that form, TorchRL-style:
+
+1. :func:`build_outcome_frames` flattens datasets into one ``[F]`` TensorDict of observations
+   (every observation of every episode, the final one included) with their labels;
+2. :class:`TerminalContrastiveSampler` is a TorchRL :class:`~torchrl.data.replay_buffers.Sampler`
+   over that storage: each sample is a row of ``2 + M + 1`` frame indices (anchor, positive,
+   ``M`` negatives, one step for the auxiliary heads);
+3. :class:`ContrastiveBatchTransform` splits the gathered ``[B, 2 + M + 1]`` frames into the keys
+   the Stage-I losses read: ``("anchor", key)``, ``("positive", key)``, ``("negatives", key)``
+   ``[B, M, ...]``, ``"task_id"``, ``("step", key)``, ``"time_to_goal"``, ``"ttg_valid"``,
+   ``"is_terminal"``.
+
+:func:`make_terminal_contrastive_buffer` assembles the three into a plain TorchRL
+:class:`~torchrl.data.ReplayBuffer`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+from tensordict import NestedKey, TensorDict, TensorDictBase
+from torchrl.data import ReplayBuffer
+from torchrl.data.replay_buffers import Sampler, Storage, TensorStorage
+from torchrl.envs.transforms import Transform
+
+from torchrl_core.data.dataset import DemoDataset
+
+__all__ = [
+    "DEFAULT_TERMINAL_WINDOW",
+    "NEGATIVE_SOURCES",
+    "ContrastiveBatchTransform",
+    "TerminalContrastiveSampler",
+    "build_outcome_frames",
+    "make_terminal_contrastive_buffer",
+]
+
+DEFAULT_TERMINAL_WINDOW = 5
+"""Default ``w``: the last 5 observations of a successful demo are its terminal window. The paper
+leaves ``w`` unspecified; with demos that stop at the first success (~90 observations on
+drawer-open), 5 frames span the last ~5% of the motion, where the outcome is already reached."""
+
+NEGATIVE_SOURCES = ("non_terminal", "failed_terminal", "other_task_terminal")
+"""Where negatives come from (paper): non-terminal observations of the anchor's task, terminal
+observations of its failed demos, successful terminal observations of other tasks."""
+
+# Frame categories.
+_TERMINAL, _NON_TERMINAL, _FAILED_TERMINAL = 0, 1, 2
+
+
+def _episode_observations(episode: TensorDictBase, obs_key: NestedKey) -> torch.Tensor:
+    """The ``L + 1`` observations of an ``L``-row episode: each row's, then the final ``next``."""
+    obs = episode.get(obs_key)
+    final = episode.get(("next", *((obs_key,) if isinstance(obs_key, str) else obs_key)))[-1:]
+    return torch.cat([obs, final])
+
+
+def build_outcome_frames(
+    datasets: Sequence[DemoDataset | TensorDictBase],
+    obs_key: NestedKey = "point_cloud",
+    *,
+    window: int = DEFAULT_TERMINAL_WINDOW,
+) -> TensorDict:
+    """Every observation of every episode of ``datasets``, with the Stage-I labels.
+
+    With ``T`` the number of observations of an episode and ``s = 0 .. T - 1`` their index
+    (the paper's ``t = s + 1``), equation 3 gives ``time_to_goal = (T - 1 - s) / (T - 1)``
+    (defined for successful demos only: ``ttg_valid``) and ``is_terminal = success and
+    s >= T - w``.
+
+    Args:
+        datasets: :class:`DemoDataset` s (or their ``data``), typically the action-free and failed
+            demos of one or many tasks. Actions are never read.
+        obs_key: the observation to encode (``"point_cloud"``, ``"state"``, ...).
+        window: ``w``, the terminal window length.
+
+    Returns:
+        A ``[F]`` TensorDict with ``obs_key``, ``"task_id"``, ``"episode_uid"`` (unique over
+        datasets), ``"frame_index"`` (``s``), ``"num_frames"`` (``T``), ``"episode_success"``,
+        ``"is_terminal"``, ``"time_to_goal"``, ``"ttg_valid"`` and ``"category"`` (0 terminal of a
+        success, 1 non-terminal, 2 terminal of a failure).
+
+    Raises:
+        ValueError: ``window`` < 1 or longer than an episode; no dataset; missing ``obs_key``.
+    """
+    if not isinstance(window, int) or window < 1:
+        raise ValueError(f"window (w) must be a positive integer, got {window!r}.")
+    if not datasets:
+        raise ValueError("build_outcome_frames needs at least one dataset.")
+    chunks = []
+    uid = 0
+    for ds in datasets:
+        data = ds.data if isinstance(ds, DemoDataset) else ds
+        if obs_key not in data.keys(True):
+            raise KeyError(
+                f"Observation key {obs_key!r} is not in the dataset "
+                f"{getattr(ds, 'root', '')} (it has {sorted(map(str, data.keys()))}); pass obs_key=."
+            )
+        _, counts = torch.unique_consecutive(data["episode"], return_counts=True)
+        for episode in data.split(counts.tolist()):
+            obs = _episode_observations(episode, obs_key)
+            num = obs.shape[0]
+            if window > num:
+                raise ValueError(
+                    f"window w={window} is longer than an episode of {num} observations "
+                    f"(task_id {int(episode['task_id'][0])}); choose w <= {num}."
+                )
+            success = bool(episode["episode_success"][0])
+            s = torch.arange(num)
+            in_window = s >= num - window
+            category = torch.where(
+                in_window,
+                torch.tensor(_TERMINAL if success else _FAILED_TERMINAL),
+                torch.tensor(_NON_TERMINAL),
+            )
+            ttg = (num - 1 - s).float() / max(num - 1, 1)
+            chunks.append(
+                TensorDict(
+                    {
+                        obs_key: obs,
+                        "task_id": episode["task_id"][:1].expand(num).clone(),
+                        "episode_uid": torch.full((num,), uid),
+                        "frame_index": s,
+                        "num_frames": torch.full((num,), num),
+                        "episode_success": torch.full((num,), success),
+                        "is_terminal": (in_window & success).float().unsqueeze(-1),
+                        "time_to_goal": ttg.unsqueeze(-1),
+                        "ttg_valid": torch.full((num, 1), success),
+                        "category": category,
+                    },
+                    batch_size=[num],
+                )
+            )
+            uid += 1
+    return torch.cat(chunks)
+
+
+class TerminalContrastiveSampler(Sampler):
+    """Draws Stage-I index rows ``[anchor, positive, M negatives, step]`` over outcome frames.
+
+    Per sample: a task (uniformly among tasks with successful demos), an anchor in one of its
+    successful terminal windows, a positive in another demo's terminal window when the task has
+    more than one successful demo (the same demo's otherwise), ``M`` negatives, and one frame of
+    any kind for the auxiliary heads. Negatives never come from a successful terminal window of the
+    anchor's own task. Each negative's source is drawn by ``negative_mix`` among the sources
+    available for that task (the paper: without failed demos, only the two others); the drawn
+    sources are recorded per sample (``"negative_source"``) and counted in :attr:`source_counts`.
+
+    Args:
+        frames: the output of :func:`build_outcome_frames`.
+
+    Keyword Args:
+        num_negatives: ``M``, negatives per anchor.
+        negative_mix: relative weight of each of :data:`NEGATIVE_SOURCES`.
+        seed: seed of the sampler's own generator (its state is in :meth:`state_dict`).
+
+    Raises:
+        ValueError: no successful demo, an unknown source, or ``M`` larger than the negatives
+            available to some task.
+    """
+
+    def __init__(
+        self,
+        frames: TensorDictBase,
+        *,
+        num_negatives: int = 16,
+        negative_mix: Mapping[str, float] | None = None,
+        seed: int = 0,
+    ) -> None:
+        mix = dict(
+            negative_mix
+            or {"non_terminal": 0.5, "failed_terminal": 0.25, "other_task_terminal": 0.25}
+        )
+        unknown = set(mix) - set(NEGATIVE_SOURCES)
+        if unknown:
+            raise ValueError(
+                f"Unknown negative source(s) {sorted(unknown)}; accepted: {NEGATIVE_SOURCES}."
+            )
+        if any(w < 0 for w in mix.values()) or not any(w > 0 for w in mix.values()):
+            raise ValueError(f"negative_mix weights must be >= 0 with one > 0, got {mix}.")
+        if not isinstance(num_negatives, int) or num_negatives < 1:
+            raise ValueError(
+                f"num_negatives (M) must be a positive integer, got {num_negatives!r}."
+            )
+        self.num_negatives = num_negatives
+        self.negative_mix = {s: float(mix.get(s, 0.0)) for s in NEGATIVE_SOURCES}
+        self._generator = torch.Generator().manual_seed(seed)
+        self._index_frames(frames)
+        self.source_counts = torch.zeros(len(NEGATIVE_SOURCES), dtype=torch.long)
+
+    def _index_frames(self, frames: TensorDictBase) -> None:
+        category, task, uid = frames["category"], frames["task_id"], frames["episode_uid"]
+        terminal = category == _TERMINAL
+        self.tasks = sorted(int(t) for t in task[terminal].unique())
+        if not self.tasks:
+            raise ValueError(
+                "No successful demo among the datasets: Stage I needs successful terminal "
+                "windows for its anchors and positives."
+            )
+        self._terminal = {t: torch.nonzero(terminal & (task == t)).squeeze(-1) for t in self.tasks}
+        self._terminal_uid = {t: uid[i] for t, i in self._terminal.items()}
+        self._sources: dict[int, list[torch.Tensor]] = {}
+        for t in self.tasks:
+            pools = [
+                torch.nonzero((category == _NON_TERMINAL) & (task == t)).squeeze(-1),
+                torch.nonzero((category == _FAILED_TERMINAL) & (task == t)).squeeze(-1),
+                torch.nonzero(terminal & (task != t)).squeeze(-1),
+            ]
+            available = sum(
+                len(p) for p, w in zip(pools, self.negative_mix.values(), strict=True) if w > 0
+            )
+            if available < self.num_negatives:
+                raise ValueError(
+                    f"num_negatives M={self.num_negatives} is larger than the {available} negatives "
+                    f"available to task_id {t} with mix {self.negative_mix}; lower M or add demos "
+                    "(failed demos, other tasks)."
+                )
+            self._sources[t] = pools
+        self._num_frames = frames.shape[0]
+
+    def mix_report(self) -> dict[str, float]:
+        """Fraction of the negatives drawn so far from each source."""
+        total = max(int(self.source_counts.sum()), 1)
+        return {
+            s: int(c) / total for s, c in zip(NEGATIVE_SOURCES, self.source_counts, strict=True)
+        }
+
+    def _draw(self, pool: torch.Tensor, n: int) -> torch.Tensor:
+        return pool[torch.randint(len(pool), (n,), generator=self._generator)]
+
+    def _sample_one(self, t: int) -> tuple[torch.Tensor, torch.Tensor]:
+        g = self._generator
+        terminal, uids = self._terminal[t], self._terminal_uid[t]
+        anchor_pos = int(torch.randint(len(terminal), (1,), generator=g))
+        others = uids != uids[anchor_pos]
+        positive = self._draw(terminal[others] if others.any() else terminal, 1)
+        pools = self._sources[t]
+        weights = torch.tensor(
+            [w if len(p) else 0.0 for p, w in zip(pools, self.negative_mix.values(), strict=True)]
+        )
+        sources = torch.multinomial(weights, self.num_negatives, replacement=True, generator=g)
+        negatives = torch.empty(self.num_negatives, dtype=torch.long)
+        for s in sources.unique().tolist():
+            where = sources == s
+            negatives[where] = self._draw(pools[s], int(where.sum()))
+        step = torch.randint(self._num_frames, (1,), generator=g)
+        row = torch.cat([terminal[anchor_pos : anchor_pos + 1], positive, negatives, step])
+        return row, sources
+
+    def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
+        if len(storage) != self._num_frames:
+            raise RuntimeError(
+                f"The storage holds {len(storage)} frames but the sampler indexed {self._num_frames}: "
+                "build both from the same build_outcome_frames output."
+            )
+        tasks = torch.tensor(self.tasks)[
+            torch.randint(len(self.tasks), (batch_size,), generator=self._generator)
+        ]
+        rows, sources = zip(*(self._sample_one(int(t)) for t in tasks), strict=True)
+        sources = torch.stack(sources)
+        self.source_counts += torch.bincount(sources.flatten(), minlength=len(NEGATIVE_SOURCES))
+        return torch.stack(rows), {"negative_source": sources}
+
+    def _empty(self) -> None:
+        self.source_counts.zero_()
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "generator": self._generator.get_state(),
+            "source_counts": self.source_counts.clone(),
+        }
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self._generator.set_state(state_dict["generator"])
+        self.source_counts = state_dict["source_counts"].clone()
+
+    def dumps(self, path) -> None:
+        torch.save(self.state_dict(), f"{path}/terminal_sampler.pt")
+
+    def loads(self, path) -> None:
+        self.load_state_dict(torch.load(f"{path}/terminal_sampler.pt"))
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(tasks={len(self.tasks)}, num_negatives={self.num_negatives}, "
+            f"negative_mix={self.negative_mix})"
+        )
+
+
+class ContrastiveBatchTransform(Transform):
+    """Splits gathered ``[B, 2 + M + 1]`` outcome frames into the Stage-I loss keys.
+
+    Output: ``("anchor", key)``, ``("positive", key)`` ``[B, ...]``, ``("negatives", key)``
+    ``[B, M, ...]``, ``"task_id"`` ``[B]``, ``("step", key)``, ``"time_to_goal"``, ``"ttg_valid"``,
+    ``"is_terminal"`` ``[B, 1]``. (The source of each negative is in the sample info:
+    ``rb.sample(return_info=True)[1]["negative_source"]``.)
+    """
+
+    def __init__(self, obs_key: NestedKey = "point_cloud") -> None:
+        super().__init__(in_keys=[obs_key], out_keys=[])
+        self.obs_key = obs_key
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        key = self.obs_key
+        obs = tensordict.get(key)
+        step = tensordict[:, -1]
+        out = TensorDict(
+            {
+                ("anchor", key): obs[:, 0],
+                ("positive", key): obs[:, 1],
+                ("negatives", key): obs[:, 2:-1],
+                "task_id": tensordict.get("task_id")[:, 0],
+                ("step", key): step.get(key),
+                "time_to_goal": step.get("time_to_goal"),
+                "ttg_valid": step.get("ttg_valid"),
+                "is_terminal": step.get("is_terminal"),
+            },
+            batch_size=tensordict.shape[:1],
+        )
+        return out
+
+
+def make_terminal_contrastive_buffer(
+    datasets: Sequence[DemoDataset | TensorDictBase],
+    *,
+    obs_key: NestedKey = "point_cloud",
+    batch_size: int = 64,
+    window: int = DEFAULT_TERMINAL_WINDOW,
+    num_negatives: int = 16,
+    negative_mix: Mapping[str, float] | None = None,
+    seed: int = 0,
+) -> ReplayBuffer:
+    """A TorchRL replay buffer yielding Stage-I batches from demo datasets.
+
+    Examples:
+        >>> rb = make_terminal_contrastive_buffer([ds_action_free, ds_failed], obs_key="state",
+        ...                                       batch_size=32, num_negatives=8)  # doctest: +SKIP
+        >>> batch = rb.sample()  # doctest: +SKIP
+        >>> batch["negatives", "state"].shape  # doctest: +SKIP
+        torch.Size([32, 8, 18])
+    """
+    frames = build_outcome_frames(datasets, obs_key, window=window)
+    sampler = TerminalContrastiveSampler(
+        frames, num_negatives=num_negatives, negative_mix=negative_mix, seed=seed
+    )
+    return ReplayBuffer(
+        storage=TensorStorage(frames),
+        sampler=sampler,
+        batch_size=batch_size,
+        transform=ContrastiveBatchTransform(obs_key),
+    )
