@@ -15,6 +15,8 @@ torchrl-core: CORE (Common Outcome Regularities from action-free demonstrations)
 
 Subcommands:
   generate   generate Meta-World demonstrations (robot, action-free, failed) to disk
+  train-encoder
+             Stage I: train the outcome encoder on action-free (and failed) demos
   info       describe a demonstration dataset (or every dataset under a folder)
   tasks      list the 50 Meta-World v3 tasks, their difficulty group and instruction
 
@@ -158,6 +160,115 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_train_encoder(sub: argparse._SubParsersAction) -> None:
+    from torchrl_core.pipeline import OutcomeTrainingConfig
+
+    d = OutcomeTrainingConfig(data=[], out="")
+    p = sub.add_parser(
+        "train-encoder",
+        help="Stage I: train the outcome encoder",
+        description=(
+            "Train CORE's outcome encoder f_phi (Stage I) on the action-free and failed datasets "
+            "under --data (robot demos are never read): symmetric terminal InfoNCE + time-to-goal "
+            "regression + terminal classification (paper, eq. 1-4). Writes OUT/encoder.pt (the "
+            "encoder alone, heads kept in its extra), OUT/diagnostics.json and "
+            "OUT/embeddings.png (held-out demos), checkpoints (resume with --resume) and "
+            "TorchRL logs (CSV by default)."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--data", nargs="+", default=["data/demos"], help="dataset folders or roots")
+    p.add_argument("--out", default="runs/encoder", help="run folder")
+    p.add_argument("--tasks", nargs="+", default=None, help="only these tasks (default: all found)")
+    p.add_argument(
+        "--obs-key", default=d.obs_key, help="observation the encoder reads: point_cloud or state"
+    )
+    p.add_argument(
+        "--preset", default=d.preset, choices=["cpu", "paper", "state"], help="encoder size"
+    )
+    p.add_argument(
+        "--num-points",
+        type=int,
+        default=256,
+        help="points per cloud (prefix of the stored FPS order)",
+    )
+    p.add_argument("--window", type=int, default=d.window, help="w, the terminal window")
+    p.add_argument(
+        "--num-negatives", type=int, default=d.num_negatives, help="M, negatives per anchor"
+    )
+    p.add_argument(
+        "--no-in-batch-negatives",
+        action="store_true",
+        help="do not contrast against other tasks' samples in the batch",
+    )
+    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--lr", type=float, default=d.lr)
+    p.add_argument("--steps", type=int, default=d.max_steps, help="gradient steps")
+    p.add_argument("--minutes", type=float, default=None, help="wall-clock budget (stops earlier)")
+    p.add_argument("--temperature", type=float, default=d.temperature, help="tau_c")
+    p.add_argument("--lambda-nce", type=float, default=d.lambda_nce)
+    p.add_argument("--lambda-ttg", type=float, default=d.lambda_ttg, help="0 removes L_ttg")
+    p.add_argument("--lambda-term", type=float, default=d.lambda_term, help="0 removes L_term")
+    p.add_argument(
+        "--eval-fraction",
+        type=float,
+        default=d.eval_fraction,
+        help="demos held out for diagnostics",
+    )
+    p.add_argument(
+        "--logger",
+        default=d.logger,
+        help="TorchRL logger: csv, tensorboard, wandb, mlflow ('' for none)",
+    )
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument(
+        "--resume", action="store_true", help="continue the run in --out from its checkpoint"
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace the run in --out")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(func=_cmd_train_encoder)
+
+
+def _cmd_train_encoder(args: argparse.Namespace) -> int:
+    from torchrl_core.pipeline import OutcomeTrainingConfig, train_outcome_encoder
+
+    cfg = OutcomeTrainingConfig(
+        data=args.data,
+        out=args.out,
+        tasks=args.tasks,
+        obs_key=args.obs_key,
+        preset=args.preset,
+        num_points=args.num_points if args.obs_key == "point_cloud" else None,
+        window=args.window,
+        num_negatives=args.num_negatives,
+        in_batch_negatives=not args.no_in_batch_negatives,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        max_steps=args.steps,
+        max_minutes=args.minutes,
+        temperature=args.temperature,
+        lambda_nce=args.lambda_nce,
+        lambda_ttg=args.lambda_ttg,
+        lambda_term=args.lambda_term,
+        eval_fraction=args.eval_fraction,
+        logger=args.logger,
+        seed=args.seed,
+    )
+    result = train_outcome_encoder(
+        cfg, resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress
+    )
+    diag = result.diagnostics
+    print(f"encoder      -> {result.encoder_path}")
+    print(
+        f"steps {result.steps} in {result.seconds:.0f} s ({result.samples_per_second:.1f} samples/s)"
+    )
+    for key in ("terminal_retrieval_top1", "ttg_mae", "terminal_auroc"):
+        value = diag.get(key)
+        print(f"{key:<24} {'n/a' if value is None else f'{value:.3f}'}")
+    print(f"embeddings   -> {diag.get('plot')}")
+    return 0
+
+
 def _add_info(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "info",
@@ -226,6 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=torchrl_core.__version__)
     sub = parser.add_subparsers(dest="command", metavar="<subcommand>")
     _add_generate(sub)
+    _add_train_encoder(sub)
     _add_info(sub)
     _add_tasks(sub)
     return parser

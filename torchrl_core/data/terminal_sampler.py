@@ -66,6 +66,7 @@ def build_outcome_frames(
     obs_key: NestedKey = "point_cloud",
     *,
     window: int = DEFAULT_TERMINAL_WINDOW,
+    num_points: int | None = None,
 ) -> TensorDict:
     """Every observation of every episode of ``datasets``, with the Stage-I labels.
 
@@ -79,6 +80,9 @@ def build_outcome_frames(
             demos of one or many tasks. Actions are never read.
         obs_key: the observation to encode (``"point_cloud"``, ``"state"``, ...).
         window: ``w``, the terminal window length.
+        num_points: keep the first ``num_points`` points of each ``[N, 3]`` cloud. Farthest point
+            sampling picks points in order, so this prefix *is* the ``num_points``-point FPS
+            cloud (cheaper CPU-scale training from 512-point datasets).
 
     Returns:
         A ``[F]`` TensorDict with ``obs_key``, ``"task_id"``, ``"episode_uid"`` (unique over
@@ -93,6 +97,8 @@ def build_outcome_frames(
         raise ValueError(f"window (w) must be a positive integer, got {window!r}.")
     if not datasets:
         raise ValueError("build_outcome_frames needs at least one dataset.")
+    if num_points is not None and (not isinstance(num_points, int) or num_points < 1):
+        raise ValueError(f"num_points must be a positive integer, got {num_points!r}.")
     chunks = []
     uid = 0
     for ds in datasets:
@@ -105,6 +111,12 @@ def build_outcome_frames(
         _, counts = torch.unique_consecutive(data["episode"], return_counts=True)
         for episode in data.split(counts.tolist()):
             obs = _episode_observations(episode, obs_key)
+            if num_points is not None:
+                if obs.ndim != 3:
+                    raise ValueError(
+                        f"num_points applies to [T, N, 3] point clouds, not {obs_key!r}."
+                    )
+                obs = obs[:, :num_points].clone()
             num = obs.shape[0]
             if window > num:
                 raise ValueError(
@@ -334,6 +346,7 @@ def make_terminal_contrastive_buffer(
     window: int = DEFAULT_TERMINAL_WINDOW,
     num_negatives: int = 16,
     negative_mix: Mapping[str, float] | None = None,
+    num_points: int | None = None,
     seed: int = 0,
 ) -> ReplayBuffer:
     """A TorchRL replay buffer yielding Stage-I batches from demo datasets.
@@ -345,7 +358,7 @@ def make_terminal_contrastive_buffer(
         >>> batch["negatives", "state"].shape  # doctest: +SKIP
         torch.Size([32, 8, 18])
     """
-    frames = build_outcome_frames(datasets, obs_key, window=window)
+    frames = build_outcome_frames(datasets, obs_key, window=window, num_points=num_points)
     sampler = TerminalContrastiveSampler(
         frames, num_negatives=num_negatives, negative_mix=negative_mix, seed=seed
     )

@@ -1,0 +1,113 @@
+"""Stage-I training end to end on a tiny state-based run: outputs, resume, diagnostics."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from torchrl_core.cli import main as cli_main
+from torchrl_core.data import ObservationConfig, generate_task_datasets
+from torchrl_core.modules import load_outcome_encoder
+from torchrl_core.pipeline import OutcomeTrainingConfig, train_outcome_encoder
+
+
+@pytest.fixture(scope="module")
+def demo_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("demos")
+    obs = ObservationConfig(obs=("state",))
+    for task in ("reach", "drawer-open"):
+        generate_task_datasets(
+            task, root, {"robot": 1, "action_free": 6, "failed": 3}, observation=obs, progress=False
+        )
+    return root
+
+
+def _cfg(root, out, **kw):
+    base = dict(
+        data=[str(root)],
+        out=str(out),
+        obs_key="state",
+        preset="state",
+        batch_size=16,
+        num_negatives=8,
+        max_steps=60,
+        log_every=10,
+        checkpoint_every=30,
+        eval_fraction=0.34,
+    )
+    return OutcomeTrainingConfig(**(base | kw))
+
+
+def test_train_writes_encoder_diagnostics_and_plot(demo_root, tmp_path):
+    result = train_outcome_encoder(_cfg(demo_root, tmp_path / "run"), progress=False)
+    assert result.steps == 60 and result.samples_per_second > 0
+    encoder, config, extra = load_outcome_encoder(result.encoder_path)
+    assert config.obs_key == "state"
+    z = encoder(torch.randn(5, 18))
+    assert torch.allclose(z.norm(dim=-1), torch.ones(5), atol=1e-5)
+    assert "heads" in extra and all("robot" not in p for p in extra["datasets"])
+    diag = json.loads((tmp_path / "run" / "diagnostics.json").read_text())
+    for key in ("terminal_retrieval_top1", "ttg_mae", "terminal_auroc"):
+        assert diag[key] is not None and 0.0 <= diag[key] <= 1.0
+    assert (tmp_path / "run" / "embeddings.png").stat().st_size > 10_000
+    csvs = list((tmp_path / "run" / "logs").rglob("*.csv"))
+    assert csvs, "TorchRL's CSV logger wrote nothing"
+    # Even 60 steps learn something: the terminal head separates terminal frames.
+    assert diag["terminal_auroc"] > 0.7
+
+
+def test_resume_continues_and_matches_uninterrupted(demo_root, tmp_path):
+    full = train_outcome_encoder(_cfg(demo_root, tmp_path / "full"), progress=False)
+    train_outcome_encoder(_cfg(demo_root, tmp_path / "part", max_steps=30), progress=False)
+    resumed = train_outcome_encoder(_cfg(demo_root, tmp_path / "part"), resume=True, progress=False)
+    assert resumed.steps == 60
+    a, _, _ = load_outcome_encoder(full.encoder_path)
+    b, _, _ = load_outcome_encoder(resumed.encoder_path)
+    for pa, pb in zip(a.parameters(), b.parameters(), strict=True):
+        assert torch.allclose(pa, pb, atol=1e-5)
+    with pytest.raises(ValueError, match="other settings"):
+        train_outcome_encoder(
+            _cfg(demo_root, tmp_path / "part", lr=0.5), resume=True, progress=False
+        )
+    with pytest.raises(FileExistsError, match="not empty"):
+        train_outcome_encoder(_cfg(demo_root, tmp_path / "part"), progress=False)
+
+
+def test_ablation_without_aux_heads(demo_root, tmp_path):
+    result = train_outcome_encoder(
+        _cfg(demo_root, tmp_path / "abl", lambda_ttg=0.0, lambda_term=0.0, max_steps=10),
+        progress=False,
+    )
+    assert result.steps == 10
+
+
+def test_no_action_free_data_is_an_error(tmp_path):
+    with pytest.raises(ValueError, match="No action-free dataset"):
+        train_outcome_encoder(_cfg(tmp_path, tmp_path / "run"), progress=False)
+
+
+def test_cli(demo_root, tmp_path, capsys):
+    argv = [
+        "train-encoder",
+        "--data",
+        str(demo_root),
+        "--out",
+        str(tmp_path / "cli"),
+        "--obs-key",
+        "state",
+        "--preset",
+        "state",
+        "--steps",
+        "20",
+        "--batch-size",
+        "8",
+        "--num-negatives",
+        "4",
+        "--no-progress",
+    ]
+    assert cli_main(argv) == 0
+    out = capsys.readouterr().out
+    assert "terminal_auroc" in out and "encoder" in out
+    assert cli_main(argv) == 2 and "--resume" in capsys.readouterr().err

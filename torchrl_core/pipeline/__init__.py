@@ -1,0 +1,23 @@
+"""Training loops and evaluation: Stage I (outcome encoder), with Stage II/III to follow."""
+
+from __future__ import annotations
+
+from torchrl_core.pipeline.outcome_diagnostics import (
+    embed_frames,
+    evaluate_outcome_encoder,
+    plot_outcome_embeddings,
+)
+from torchrl_core.pipeline.outcome_training import (
+    OutcomeTrainingConfig,
+    OutcomeTrainingResult,
+    train_outcome_encoder,
+)
+
+__all__ = [
+    "OutcomeTrainingConfig",
+    "OutcomeTrainingResult",
+    "embed_frames",
+    "evaluate_outcome_encoder",
+    "plot_outcome_embeddings",
+    "train_outcome_encoder",
+]

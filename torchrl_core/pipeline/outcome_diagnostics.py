@@ -1,0 +1,178 @@
+"""Held-out diagnostics of a Stage-I outcome encoder, and a picture of its embedding space.
+
+Three numbers on demos the encoder never trained on:
+
+- terminal retrieval top-1: for a held-out terminal anchor, is the positive (a terminal frame of
+  another held-out demo of the same task) closer than all of ``M`` negatives drawn as in training;
+- time-to-goal mean absolute error of the regression head on every frame of successful demos;
+- terminal-head AUROC: successful terminal frames against every other frame (non-terminal and
+  failed-terminal ones).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+from torch import nn
+
+from torchrl_core.data.terminal_sampler import (
+    ContrastiveBatchTransform,
+    TerminalContrastiveSampler,
+)
+
+__all__ = ["embed_frames", "evaluate_outcome_encoder", "plot_outcome_embeddings"]
+
+
+@torch.no_grad()
+def embed_frames(
+    encoder: nn.Module, observations: torch.Tensor, batch_size: int = 256
+) -> torch.Tensor:
+    """Embeds ``[F, ...]`` observations in chunks (bounded memory)."""
+    return torch.cat([encoder(chunk) for chunk in observations.split(batch_size)])
+
+
+@torch.no_grad()
+def _retrieval_accuracy(
+    encoder: nn.Module,
+    frames: TensorDictBase,
+    obs_key: NestedKey,
+    num_negatives: int,
+    temperature: float,
+    seed: int,
+    num_queries: int = 512,
+) -> float | None:
+    from torchrl.data import TensorStorage
+
+    m = num_negatives
+    while m >= 1:
+        try:
+            sampler = TerminalContrastiveSampler(frames, num_negatives=m, seed=seed + 1)
+            break
+        except ValueError:
+            m //= 2  # a small held-out split may not offer M negatives
+    else:
+        return None
+    rows, _ = sampler.sample(TensorStorage(frames), num_queries)
+    batch = ContrastiveBatchTransform(obs_key)(frames[rows])
+    za, zp = encoder(batch["anchor", obs_key]), encoder(batch["positive", obs_key])
+    zn = encoder(batch["negatives", obs_key])
+    pos = (za * zp).sum(-1, keepdim=True)
+    neg = torch.einsum("bd,bmd->bm", za, zn)
+    return float((pos > neg).all(-1).float().mean())
+
+
+def _auroc(scores: torch.Tensor, labels: torch.Tensor) -> float | None:
+    if labels.all() or not labels.any():
+        return None
+    from sklearn.metrics import roc_auc_score
+
+    return float(roc_auc_score(labels.numpy(), scores.numpy()))
+
+
+def evaluate_outcome_encoder(
+    encoder: nn.Module,
+    heads: nn.Module,
+    frames: TensorDictBase,
+    *,
+    obs_key: NestedKey = "point_cloud",
+    num_negatives: int = 16,
+    temperature: float = 0.1,
+    seed: int = 0,
+    plot_path: str | Path | None = None,
+) -> dict[str, Any]:
+    """The held-out diagnostics (see the module doc) of ``encoder`` and ``heads`` on ``frames``.
+
+    Args:
+        frames: held-out outcome frames (:func:`~torchrl_core.data.build_outcome_frames`).
+
+    Returns:
+        ``terminal_retrieval_top1``, ``ttg_mae``, ``terminal_auroc`` (``None`` where the split
+        lacks what a metric needs) and the frame counts.
+    """
+    was_training = encoder.training
+    encoder.eval()
+    heads.eval()
+    try:
+        if frames.shape[0] == 0:
+            return {"terminal_retrieval_top1": None, "ttg_mae": None, "terminal_auroc": None}
+        z = embed_frames(encoder, frames.get(obs_key))
+        with torch.no_grad():
+            ttg = heads.time_to_goal(z)
+            logit = heads.terminal_logit(z).squeeze(-1)
+        valid = frames["ttg_valid"].squeeze(-1)
+        mae = (
+            float((ttg - frames["time_to_goal"]).abs().squeeze(-1)[valid].mean())
+            if valid.any()
+            else None
+        )
+        labels = frames["is_terminal"].squeeze(-1) > 0.5
+        result = {
+            "terminal_retrieval_top1": _retrieval_accuracy(
+                encoder, frames, obs_key, num_negatives, temperature, seed
+            ),
+            "ttg_mae": mae,
+            "terminal_auroc": _auroc(logit, labels),
+            "eval_episodes": int(frames["episode_uid"].unique().numel()),
+        }
+        if plot_path is not None:
+            plot_outcome_embeddings(z, frames, plot_path)
+            result["plot"] = str(plot_path)
+        return result
+    finally:
+        encoder.train(was_training)
+        heads.train(was_training)
+
+
+def plot_outcome_embeddings(z: torch.Tensor, frames: TensorDictBase, path: str | Path) -> Path:
+    """A 2-D PCA of the embeddings: successful demos coloured by time-to-goal, terminal frames
+    ringed, failed demos as grey crosses."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from sklearn.decomposition import PCA
+
+    xy = PCA(n_components=2).fit_transform(z.numpy()) if z.shape[0] >= 2 else z[:, :2].numpy()
+    success = frames["episode_success"].numpy()
+    terminal = frames["is_terminal"].squeeze(-1).numpy() > 0.5
+    failed_terminal = (frames["category"] == 2).numpy()
+    fig, ax = plt.subplots(figsize=(6.5, 5))
+    ax.scatter(xy[~success, 0], xy[~success, 1], marker="x", c="0.6", s=14, label="failed demos")
+    ax.scatter(
+        xy[failed_terminal, 0],
+        xy[failed_terminal, 1],
+        marker="x",
+        c="k",
+        s=22,
+        label="failed, last w frames",
+    )
+    sc = ax.scatter(
+        xy[success, 0],
+        xy[success, 1],
+        c=frames["time_to_goal"].squeeze(-1).numpy()[success],
+        cmap="viridis",
+        s=12,
+        label="successful demos",
+    )
+    ax.scatter(
+        xy[terminal, 0],
+        xy[terminal, 1],
+        facecolors="none",
+        edgecolors="r",
+        s=60,
+        linewidths=1.2,
+        label="terminal window (success)",
+    )
+    fig.colorbar(sc, ax=ax, label="time to goal (1 = start, 0 = success)")
+    ax.set_title("Held-out outcome embeddings (PCA)")
+    ax.set_xlabel("PC 1")
+    ax.set_ylabel("PC 2")
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -1,0 +1,368 @@
+"""Stage I training: the outcome encoder from action-free (and failed) demonstrations.
+
+Read top to bottom, one run is: find the action-free and failed datasets, hold out the last
+demos of each for diagnostics, flatten the rest into outcome frames behind a TorchRL replay
+buffer with the terminal contrastive sampler, and minimise the Stage-I objective (paper,
+equation 4) with AdamW, logging with TorchRL's logger and checkpointing so that an interrupted
+run resumes where it stopped. At the end: the encoder checkpoint (heads kept apart), and the
+held-out diagnostics with a plot of the embeddings.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl import torchrl_logger
+from torchrl.data import ReplayBuffer, TensorStorage
+from torchrl.record.loggers import get_logger
+from tqdm.auto import tqdm
+
+from torchrl_core.data.dataset import DemoDataset, find_demo_datasets, read_metadata
+from torchrl_core.data.terminal_sampler import (
+    DEFAULT_TERMINAL_WINDOW,
+    ContrastiveBatchTransform,
+    TerminalContrastiveSampler,
+    build_outcome_frames,
+)
+from torchrl_core.envs.tasks import resolve_task_name
+from torchrl_core.modules import (
+    OutcomeEncoderConfig,
+    encoder_preset,
+    save_outcome_encoder,
+)
+from torchrl_core.objectives import OutcomeRepresentationLoss
+from torchrl_core.pipeline.outcome_diagnostics import evaluate_outcome_encoder
+
+__all__ = ["OutcomeTrainingConfig", "OutcomeTrainingResult", "train_outcome_encoder"]
+
+STAGE1_KINDS = ("action_free", "failed")  # Stage I never reads the robot demos
+
+
+@dataclass
+class OutcomeTrainingConfig:
+    """Everything a Stage-I run depends on (saved with its checkpoints).
+
+    Attributes:
+        data: dataset folders, or roots searched for them (only ``action_free`` and ``failed``
+            datasets are used).
+        out: run folder (checkpoints, logs, encoder, diagnostics).
+        tasks: keep only these tasks (default: all found).
+        obs_key: observation the encoder reads.
+        preset: encoder preset (``"cpu"``, ``"paper"``, ``"state"``); ``encoder`` overrides it.
+        encoder: explicit :class:`OutcomeEncoderConfig` fields (override the preset).
+        num_points: use the first ``num_points`` points of each stored cloud. Farthest point
+            sampling picks points in order, so a prefix of a 512-point cloud *is* its
+            ``num_points``-point FPS cloud.
+        window: ``w``, the terminal window.
+        num_negatives: ``M``.
+        negative_mix: weights of the negative sources.
+        in_batch_negatives: also contrast against the other samples of the batch (other tasks).
+        batch_size, lr, weight_decay: optimisation.
+        max_steps: gradient steps; ``max_minutes`` stops earlier on a wall-clock budget.
+        temperature, lambda_nce, lambda_ttg, lambda_term: the loss (equations 1-4).
+        eval_fraction: fraction of each dataset's demos held out for diagnostics.
+        log_every, checkpoint_every: in steps.
+        logger: TorchRL logger type (``"csv"``, ``"tensorboard"``, ``"wandb"``, ...).
+        seed: seeds the model, the split and the sampler.
+    """
+
+    data: list[str]
+    out: str
+    tasks: list[str] | None = None
+    obs_key: str = "point_cloud"
+    preset: str = "cpu"
+    encoder: dict[str, Any] = field(default_factory=dict)
+    num_points: int | None = None
+    window: int = DEFAULT_TERMINAL_WINDOW
+    num_negatives: int = 16
+    negative_mix: dict[str, float] | None = None
+    in_batch_negatives: bool = True
+    batch_size: int = 32
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    max_steps: int = 2000
+    max_minutes: float | None = None
+    temperature: float = 0.1
+    lambda_nce: float = 1.0
+    lambda_ttg: float = 1.0
+    lambda_term: float = 1.0
+    eval_fraction: float = 0.2
+    log_every: int = 25
+    checkpoint_every: int = 250
+    logger: str = "csv"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        self.data = [
+            str(p) for p in ([self.data] if isinstance(self.data, (str, Path)) else self.data)
+        ]
+        if not 0.0 <= self.eval_fraction < 1.0:
+            raise ValueError(f"eval_fraction must be in [0, 1), got {self.eval_fraction}.")
+        for name in ("batch_size", "max_steps", "log_every", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
+        if self.num_points is not None and self.num_points < 1:
+            raise ValueError(f"num_points must be >= 1, got {self.num_points}.")
+        if self.tasks is not None:
+            self.tasks = [resolve_task_name(t) for t in self.tasks]
+
+    def encoder_config(self, in_dim: int) -> OutcomeEncoderConfig:
+        overrides = {"obs_key": self.obs_key, **self.encoder}
+        if self.preset == "state" or overrides.get("backbone") == "state":
+            overrides.setdefault("in_dim", in_dim)
+        return encoder_preset(self.preset, **overrides)
+
+
+@dataclass
+class OutcomeTrainingResult:
+    """Paths and numbers of a finished Stage-I run."""
+
+    encoder_path: Path
+    diagnostics: dict[str, Any]
+    steps: int
+    seconds: float
+    samples_per_second: float
+
+
+def _find_stage1_datasets(cfg: OutcomeTrainingConfig) -> list[DemoDataset]:
+    paths: list[Path] = []
+    for p in map(Path, cfg.data):
+        paths += [p] if (p / "metadata.json").is_file() else find_demo_datasets(p)
+    chosen = []
+    for p in dict.fromkeys(paths):
+        meta = read_metadata(p)
+        if meta["kind"] in STAGE1_KINDS and (cfg.tasks is None or meta["task"] in cfg.tasks):
+            chosen.append(DemoDataset(p))
+    if not any(ds.kind == "action_free" for ds in chosen):
+        raise ValueError(
+            f"No action-free dataset found in {cfg.data}"
+            + (f" for tasks {cfg.tasks}" if cfg.tasks else "")
+            + ": generate some with `torchrl-core generate`."
+        )
+    return chosen
+
+
+def _split_frames(
+    frames: TensorDictBase, fraction: float, seed: int
+) -> tuple[TensorDictBase, TensorDictBase]:
+    """Holds out the last ``fraction`` of the demos of each (task, success) group, by episode."""
+    uid, task, success = frames["episode_uid"], frames["task_id"], frames["episode_success"]
+    held = torch.zeros_like(uid, dtype=torch.bool)
+    if fraction > 0:
+        for t in task.unique():
+            for s in (True, False):
+                group = uid[(task == t) & (success == s)].unique()
+                n_eval = math.ceil(fraction * len(group)) if len(group) > 1 else 0
+                if n_eval:
+                    held |= torch.isin(uid, group[-n_eval:])
+    return frames[~held], frames[held]
+
+
+def _atomic_save(obj: Any, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+_RESUME_MAY_CHANGE = {"max_steps", "max_minutes", "log_every", "checkpoint_every", "logger"}
+
+
+def _check_resumable(saved: dict[str, Any], wanted: dict[str, Any], path: Path) -> None:
+    differ = [k for k in wanted if k not in _RESUME_MAY_CHANGE and saved.get(k) != wanted[k]]
+    if differ:
+        raise ValueError(
+            f"Cannot resume {path}: it was trained with other settings ({', '.join(differ)}). "
+            "Start a new run (another out folder, or overwrite)."
+        )
+
+
+def _prepare_out_dir(out: Path, *, resume: bool, overwrite: bool) -> Path | None:
+    checkpoint = out / "checkpoint.pt"
+    if out.exists() and any(out.iterdir()):
+        if resume and checkpoint.exists():
+            return checkpoint
+        if not overwrite:
+            raise FileExistsError(
+                f"{out} is not empty; pass resume=True (CLI: --resume) to continue its run, or "
+                "overwrite=True (CLI: --overwrite) to start again."
+            )
+        if not (out / "stage1_config.json").exists() and not checkpoint.exists():
+            raise FileExistsError(
+                f"{out} holds something other than a Stage-I run; not replacing it."
+            )
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    return None
+
+
+def train_outcome_encoder(
+    cfg: OutcomeTrainingConfig,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> OutcomeTrainingResult:
+    """Runs Stage I and writes ``encoder.pt``, ``diagnostics.json`` and ``embeddings.png``.
+
+    Examples:
+        >>> cfg = OutcomeTrainingConfig(data=["data/demos"], out="runs/encoder", obs_key="state",
+        ...                             preset="state", max_steps=500)  # doctest: +SKIP
+        >>> result = train_outcome_encoder(cfg)  # doctest: +SKIP
+        >>> result.diagnostics["terminal_auroc"]  # doctest: +SKIP
+        0.99
+    """
+    out = Path(cfg.out)
+    checkpoint_path = _prepare_out_dir(out, resume=resume, overwrite=overwrite)
+    (out / "stage1_config.json").write_text(json.dumps(asdict(cfg), indent=2))
+    torch.manual_seed(cfg.seed)
+
+    datasets = _find_stage1_datasets(cfg)
+    frames = build_outcome_frames(
+        datasets, cfg.obs_key, window=cfg.window, num_points=cfg.num_points
+    )
+    train_frames, eval_frames = _split_frames(frames, cfg.eval_fraction, cfg.seed)
+    sampler = TerminalContrastiveSampler(
+        train_frames, num_negatives=cfg.num_negatives, negative_mix=cfg.negative_mix, seed=cfg.seed
+    )
+    buffer = ReplayBuffer(
+        storage=TensorStorage(train_frames),
+        sampler=sampler,
+        batch_size=cfg.batch_size,
+        transform=ContrastiveBatchTransform(cfg.obs_key),
+    )
+
+    enc_cfg = cfg.encoder_config(in_dim=frames.get(cfg.obs_key).shape[-1])
+    encoder, heads = enc_cfg.build_encoder(), enc_cfg.build_heads()
+    loss_module = OutcomeRepresentationLoss(
+        encoder,
+        heads,
+        lambda_nce=cfg.lambda_nce,
+        lambda_ttg=cfg.lambda_ttg,
+        lambda_term=cfg.lambda_term,
+        temperature=cfg.temperature,
+        in_batch_negatives=cfg.in_batch_negatives,
+    )
+    loss_module.set_observation_key(cfg.obs_key)
+    optimizer = torch.optim.AdamW(
+        loss_module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay
+    )
+
+    step, elapsed = 0, 0.0
+    logger_state = None
+    if checkpoint_path is not None:
+        state = torch.load(checkpoint_path, weights_only=False)
+        _check_resumable(state["config"], asdict(cfg), checkpoint_path)
+        encoder.load_state_dict(state["encoder"])
+        heads.load_state_dict(state["heads"])
+        optimizer.load_state_dict(state["optimizer"])
+        sampler.load_state_dict(state["sampler"])
+        torch.set_rng_state(state["torch_rng"])
+        step, elapsed, logger_state = state["step"], state["seconds"], state.get("logger")
+        torchrl_logger.info(f"Resuming Stage I from step {step} ({checkpoint_path})")
+    logger = (
+        get_logger(
+            cfg.logger,
+            logger_name=str(out / "logs"),
+            experiment_name="stage1",
+            state_dict=logger_state,
+        )
+        if cfg.logger
+        else None
+    )
+
+    def save_checkpoint() -> None:
+        _atomic_save(
+            {
+                "step": step,
+                "seconds": elapsed,
+                "encoder": encoder.state_dict(),
+                "heads": heads.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "sampler": sampler.state_dict(),
+                "torch_rng": torch.get_rng_state(),
+                "logger": logger.state_dict()
+                if logger is not None and hasattr(logger, "state_dict")
+                else None,
+                "config": asdict(cfg),
+            },
+            out / "checkpoint.pt",
+        )
+
+    budget = None if cfg.max_minutes is None else cfg.max_minutes * 60
+    bar = tqdm(total=cfg.max_steps, initial=step, desc="Stage I", unit="step", disable=not progress)
+    start = time.perf_counter() - elapsed
+    while step < cfg.max_steps and (budget is None or elapsed < budget):
+        loss_module.train()
+        metrics = loss_module(buffer.sample())
+        total = sum(v for k, v in metrics.items() if k.startswith("loss_"))
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        optimizer.step()
+        step += 1
+        elapsed = time.perf_counter() - start
+        bar.update(1)
+        if step % cfg.log_every == 0 or step == 1:
+            scalars = {k: float(v) for k, v in metrics.items()} | {"loss_total": float(total)}
+            bar.set_postfix(loss=f"{float(total):.3f}", acc=f"{scalars.get('nce_accuracy', 0):.2f}")
+            if logger is not None:
+                for k, v in scalars.items():
+                    logger.log_scalar(f"train/{k}", v, step=step)
+        if step % cfg.checkpoint_every == 0:
+            save_checkpoint()
+    bar.close()
+    save_checkpoint()
+    samples = step * cfg.batch_size
+    torchrl_logger.info(
+        f"Stage I: {step} steps in {elapsed:.0f} s ({samples / max(elapsed, 1e-9):.1f} samples/s)"
+    )
+
+    diagnostics = evaluate_outcome_encoder(
+        encoder,
+        heads,
+        eval_frames,
+        obs_key=cfg.obs_key,
+        num_negatives=cfg.num_negatives,
+        temperature=cfg.temperature,
+        seed=cfg.seed,
+        plot_path=out / "embeddings.png",
+    )
+    diagnostics |= {
+        "steps": step,
+        "train_seconds": round(elapsed, 1),
+        "negative_mix_drawn": sampler.mix_report(),
+        "train_frames": int(train_frames.shape[0]),
+        "eval_frames": int(eval_frames.shape[0]),
+    }
+    if logger is not None:
+        for k, v in diagnostics.items():
+            if isinstance(v, (int, float)):
+                logger.log_scalar(f"eval/{k}", float(v), step=step)
+    (out / "diagnostics.json").write_text(json.dumps(diagnostics, indent=2))
+    encoder_path = out / "encoder.pt"
+    save_outcome_encoder(
+        encoder_path,
+        encoder,
+        enc_cfg,
+        extra={
+            "heads": heads.state_dict(),
+            "stage1": asdict(cfg),
+            "datasets": [str(ds.root) for ds in datasets],
+            "diagnostics": diagnostics,
+        },
+    )
+    return OutcomeTrainingResult(
+        encoder_path=encoder_path,
+        diagnostics=diagnostics,
+        steps=step,
+        seconds=elapsed,
+        samples_per_second=samples / max(elapsed, 1e-9),
+    )
