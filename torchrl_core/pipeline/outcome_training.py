@@ -69,6 +69,8 @@ class OutcomeTrainingConfig:
         batch_size, lr, weight_decay: optimisation.
         max_steps: gradient steps; ``max_minutes`` stops earlier on a wall-clock budget.
         temperature, lambda_nce, lambda_ttg, lambda_term: the loss (equations 1-4).
+        terminal_pos_weight: BCE weight of terminal frames; ``"auto"`` balances the classes
+            (non-terminal / terminal frame count: terminal windows are ~5% of the frames).
         eval_fraction: fraction of each dataset's demos held out for diagnostics.
         log_every, checkpoint_every: in steps.
         logger: TorchRL logger type (``"csv"``, ``"tensorboard"``, ``"wandb"``, ...).
@@ -95,6 +97,7 @@ class OutcomeTrainingConfig:
     lambda_nce: float = 1.0
     lambda_ttg: float = 1.0
     lambda_term: float = 1.0
+    terminal_pos_weight: float | str | None = "auto"
     eval_fraction: float = 0.2
     log_every: int = 25
     checkpoint_every: int = 250
@@ -165,6 +168,13 @@ def _split_frames(
                 if n_eval:
                     held |= torch.isin(uid, group[-n_eval:])
     return frames[~held], frames[held]
+
+
+def _pos_weight(setting: float | str | None, frames: TensorDictBase) -> float | None:
+    if setting != "auto":
+        return setting
+    terminal = float(frames["is_terminal"].sum())
+    return (frames.shape[0] - terminal) / max(terminal, 1.0)
 
 
 def _atomic_save(obj: Any, path: Path) -> None:
@@ -250,6 +260,7 @@ def train_outcome_encoder(
         lambda_term=cfg.lambda_term,
         temperature=cfg.temperature,
         in_batch_negatives=cfg.in_batch_negatives,
+        pos_weight=_pos_weight(cfg.terminal_pos_weight, train_frames),
     )
     loss_module.set_observation_key(cfg.obs_key)
     optimizer = torch.optim.AdamW(
@@ -311,7 +322,8 @@ def train_outcome_encoder(
         elapsed = time.perf_counter() - start
         bar.update(1)
         if step % cfg.log_every == 0 or step == 1:
-            scalars = {k: float(v) for k, v in metrics.items()} | {"loss_total": float(total)}
+            scalars = {k: float(v.detach()) for k, v in metrics.items()}
+            scalars["loss_total"] = float(total.detach())
             bar.set_postfix(loss=f"{float(total):.3f}", acc=f"{scalars.get('nce_accuracy', 0):.2f}")
             if logger is not None:
                 for k, v in scalars.items():

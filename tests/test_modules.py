@@ -1,0 +1,308 @@
+"""Tests of torchrl_core.modules: backbones, outcome encoder, heads, configs, checkpoints."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_core.modules import (
+    ENCODER_PRESETS,
+    OutcomeEncoder,
+    OutcomeEncoderConfig,
+    OutcomeHeads,
+    PointNetEncoder,
+    StateEncoder,
+    encoder_fingerprint,
+    encoder_preset,
+    load_outcome_encoder,
+    save_outcome_encoder,
+)
+
+SMALL = dict(hidden_dims=(16, 32), feature_dim=32, embed_dim=8, head_hidden=8)
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(0)
+
+
+def _n_params(module: torch.nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+# ---------------------------------------------------------------- backbones
+
+
+def test_pointnet_permutation_invariant():
+    enc = PointNetEncoder(hidden_dims=(32, 64), out_dim=48)
+    points = torch.randn(3, 200, 3)
+    out = enc(points)
+    shuffled = points[:, torch.randperm(200)]
+    assert not torch.equal(shuffled, points)
+    torch.testing.assert_close(enc(shuffled), out, atol=1e-6, rtol=0)
+    # Per-sample permutations too.
+    idx = torch.stack([torch.randperm(200) for _ in range(3)])
+    per_sample = torch.gather(points, 1, idx[..., None].expand(-1, -1, 3))
+    torch.testing.assert_close(enc(per_sample), out, atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("lead", [(), (4,), (2, 3), (2, 1, 3)])
+def test_pointnet_leading_dims(lead):
+    enc = PointNetEncoder(hidden_dims=(16, 32), out_dim=24)
+    points = torch.randn(*lead, 50, 3)
+    out = enc(points)
+    assert out.shape == (*lead, 24)
+    assert enc.out_dim == 24
+    # Batched output equals per-sample output.
+    flat = points.reshape(-1, 50, 3)
+    per_sample = torch.stack([enc(p) for p in flat]).reshape(*lead, 24)
+    torch.testing.assert_close(out, per_sample, atol=1e-5, rtol=1e-5)
+
+
+def test_pointnet_structure_and_options():
+    enc = PointNetEncoder(in_channels=6, hidden_dims=(8, 16, 32), out_dim=12)
+    linears = [m for m in enc.modules() if isinstance(m, torch.nn.Linear)]
+    norms = [m for m in enc.modules() if isinstance(m, torch.nn.LayerNorm)]
+    assert [(m.in_features, m.out_features) for m in linears] == [
+        (6, 8),
+        (8, 16),
+        (16, 32),
+        (32, 12),
+    ]
+    assert [m.normalized_shape for m in norms] == [(8,), (16,), (32,), (12,)]
+    assert enc(torch.randn(5, 10, 6)).shape == (5, 12)
+    plain = PointNetEncoder(hidden_dims=(8,), out_dim=4, use_layernorm=False)
+    assert not any(isinstance(m, torch.nn.LayerNorm) for m in plain.modules())
+
+
+def test_pointnet_rejects_bad_input():
+    enc = PointNetEncoder(hidden_dims=(8,), out_dim=4)
+    with pytest.raises(ValueError, match=r"\[\.\.\., N, 3\]"):
+        enc(torch.randn(2, 10, 4))
+    with pytest.raises(ValueError, match="N > 0"):
+        enc(torch.randn(2, 0, 3))
+    with pytest.raises(ValueError, match="hidden_dims"):
+        PointNetEncoder(hidden_dims=())
+
+
+def test_state_encoder_shapes():
+    enc = StateEncoder(in_dim=21, hidden_dims=(32, 32), out_dim=16)
+    assert enc(torch.randn(21)).shape == (16,)
+    assert enc(torch.randn(4, 3, 21)).shape == (4, 3, 16)
+    assert enc.out_dim == 16
+    assert sum(isinstance(m, torch.nn.LayerNorm) for m in enc.modules()) == 2
+    plain = StateEncoder(in_dim=21, hidden_dims=(32,), out_dim=16, use_layernorm=False)
+    assert not any(isinstance(m, torch.nn.LayerNorm) for m in plain.modules())
+    with pytest.raises(ValueError, match=r"\[\.\.\., 21\]"):
+        enc(torch.randn(4, 20))
+
+
+@pytest.mark.parametrize("preset", ["paper", "state"])
+def test_gradient_reaches_every_parameter(preset):
+    cfg = encoder_preset(preset, in_dim=21) if preset == "state" else encoder_preset(preset)
+    enc = cfg.build_encoder()
+    obs = torch.randn(6, 64, 3) if preset == "paper" else torch.randn(6, 21)
+    z = enc(obs)
+    (z * torch.randn_like(z)).sum().backward()
+    for name, p in enc.named_parameters():
+        assert p.grad is not None, name
+        assert p.grad.abs().sum() > 0, name
+
+
+# ---------------------------------------------------------------- encoder and heads
+
+
+def test_outcome_encoder_unit_norm():
+    enc = OutcomeEncoder(PointNetEncoder(hidden_dims=(16, 32), out_dim=32), embed_dim=8)
+    assert enc.embed_dim == 8 and enc.feature_dim == 32
+    z = enc(torch.randn(2, 3, 40, 3) * 10)
+    assert z.shape == (2, 3, 8)
+    torch.testing.assert_close(z.norm(dim=-1), torch.ones(2, 3))
+
+
+def test_outcome_encoder_feature_dim():
+    backbone = torch.nn.Linear(5, 7)  # no out_dim attribute
+    with pytest.raises(ValueError, match="feature_dim"):
+        OutcomeEncoder(backbone)
+    enc = OutcomeEncoder(backbone, embed_dim=4, feature_dim=7)
+    assert enc(torch.randn(3, 5)).shape == (3, 4)
+    with pytest.raises(ValueError, match="embed_dim"):
+        OutcomeEncoder(backbone, embed_dim=0, feature_dim=7)
+
+
+def test_heads_ranges_and_separation():
+    heads = OutcomeHeads(embed_dim=8, hidden=16)
+    z = torch.randn(500, 8) * 5
+    ttg, logit = heads(z)
+    assert ttg.shape == logit.shape == (500, 1)
+    assert ttg.min() >= 0 and ttg.max() <= 1
+    assert logit.min() < 0 < logit.max()  # a logit, not a probability
+    torch.testing.assert_close(ttg, heads.time_to_goal(z))
+    torch.testing.assert_close(logit, heads.terminal_logit(z))
+    assert heads.time_to_goal(torch.randn(2, 3, 8)).shape == (2, 3, 1)
+    # The heads hold no encoder parameters, and the encoder no head parameters.
+    enc = OutcomeEncoderConfig(**SMALL).build_encoder()
+    assert not {id(p) for p in heads.parameters()} & {id(p) for p in enc.parameters()}
+    assert not any(isinstance(m, OutcomeHeads) for m in enc.modules())
+
+
+# ---------------------------------------------------------------- configs and presets
+
+
+def test_presets_build():
+    paper, cpu = encoder_preset("paper"), encoder_preset("cpu")
+    state = encoder_preset("state", in_dim=21)
+    assert set(ENCODER_PRESETS) == {"paper", "cpu", "state"}
+    assert paper.hidden_dims == (64, 128, 256) and paper.feature_dim == 256
+    assert cpu.hidden_dims == (32, 64, 128) and cpu.feature_dim == 128
+    assert paper.embed_dim == cpu.embed_dim == state.embed_dim == 64
+    assert state.obs_key == "state" and state.hidden_dims == (256, 256)
+    encoders = {n: c.build_encoder() for n, c in [("paper", paper), ("cpu", cpu), ("state", state)]}
+    assert isinstance(encoders["paper"].backbone, PointNetEncoder)
+    assert isinstance(encoders["state"].backbone, StateEncoder)
+    assert _n_params(encoders["cpu"]) < _n_params(encoders["paper"]) / 2
+    assert encoders["state"](torch.randn(3, 21)).shape == (3, 64)
+    assert encoder_preset("cpu", embed_dim=32).build_heads().embed_dim == 32
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match=r"unknown backbone 'resnet'.*pointnet.*state"):
+        OutcomeEncoderConfig(backbone="resnet")
+    with pytest.raises(ValueError, match="embed_dim"):
+        OutcomeEncoderConfig(embed_dim=0)
+    with pytest.raises(ValueError, match="embed_dim"):
+        OutcomeEncoderConfig(embed_dim=-4)
+    with pytest.raises(ValueError, match="needs in_dim"):
+        OutcomeEncoderConfig(backbone="state")
+    with pytest.raises(ValueError, match="needs in_dim"):
+        encoder_preset("state")
+    with pytest.raises(ValueError, match="hidden_dims"):
+        OutcomeEncoderConfig(hidden_dims=())
+    with pytest.raises(ValueError, match=r"hidden_dims\[1\]"):
+        OutcomeEncoderConfig(hidden_dims=(8, 0))
+    with pytest.raises(ValueError, match=r"unknown encoder preset 'gpu'.*cpu.*paper"):
+        encoder_preset("gpu")
+    with pytest.raises(ValueError, match=r"unknown OutcomeEncoderConfig fields \['embed'\]"):
+        encoder_preset("cpu", embed=3)
+
+
+def test_config_dict_round_trip():
+    cfg = encoder_preset("state", in_dim=21, hidden_dims=[64, 64])
+    assert cfg.hidden_dims == (64, 64)  # lists become tuples
+    data = cfg.to_dict()
+    assert data["hidden_dims"] == [64, 64] and data["in_dim"] == 21
+    assert OutcomeEncoderConfig.from_dict(data) == cfg
+    assert OutcomeEncoderConfig().in_dim == 3
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.embed_dim = 3
+
+
+# ---------------------------------------------------------------- TensorDict export
+
+
+@pytest.mark.parametrize("batch", [(4,), (4, 3)])
+def test_tensordict_module(batch):
+    enc = OutcomeEncoderConfig(**SMALL).build_encoder()
+    module = enc.as_tensordict_module()
+    assert module.in_keys == ["point_cloud"] and module.out_keys == ["z_t"]
+    td = TensorDict({"point_cloud": torch.randn(*batch, 30, 3)}, batch_size=batch)
+    out = module(td)
+    assert out["z_t"].shape == (*batch, 8)
+    torch.testing.assert_close(out["z_t"], enc(td["point_cloud"]))
+    assert {id(p) for p in module.parameters()} == {id(p) for p in enc.parameters()}
+
+
+def test_tensordict_module_nested_keys():
+    cfg = encoder_preset("state", in_dim=5, **{k: SMALL[k] for k in ("hidden_dims", "embed_dim")})
+    module = cfg.build_encoder().as_tensordict_module(("next", "state"), ("next", "z"))
+    td = TensorDict({"next": {"state": torch.randn(2, 6, 5)}}, batch_size=[2, 6])
+    assert module(td)["next", "z"].shape == (2, 6, 8)
+
+
+# ---------------------------------------------------------------- checkpoints
+
+
+def test_save_load_round_trip(tmp_path):
+    cfg = OutcomeEncoderConfig(**SMALL)
+    enc = cfg.build_encoder()
+    obs = torch.randn(3, 40, 3)
+    path = save_outcome_encoder(
+        tmp_path / "sub" / "f_phi.pt", enc, cfg, extra={"task": "reach", "step": 7}
+    )
+    assert os.listdir(path.parent) == ["f_phi.pt"]  # no temporary file left behind
+    raw = torch.load(path, weights_only=True)
+    assert raw["format"] == "torchrl_core.outcome_encoder" and raw["format_version"] == 1
+    assert raw["fingerprint"] == encoder_fingerprint(enc)
+    assert set(raw) == {"format", "format_version", "config", "state_dict", "fingerprint", "extra"}
+    loaded, cfg2, extra = load_outcome_encoder(path)
+    assert cfg2 == cfg and extra == {"task": "reach", "step": 7}
+    assert torch.equal(loaded(obs), enc(obs))
+    assert encoder_fingerprint(loaded) == encoder_fingerprint(enc)
+    assert load_outcome_encoder(save_outcome_encoder(tmp_path / "b.pt", enc, cfg))[2] == {}
+
+
+def test_load_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no outcome-encoder checkpoint"):
+        load_outcome_encoder(tmp_path / "missing.pt")
+    torch.save({"format": "something.else", "state_dict": {}}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not an outcome-encoder checkpoint"):
+        load_outcome_encoder(tmp_path / "other.pt")
+    torch.save([1, 2, 3], tmp_path / "list.pt")
+    with pytest.raises(ValueError, match="not an outcome-encoder checkpoint"):
+        load_outcome_encoder(tmp_path / "list.pt")
+    (tmp_path / "text.pt").write_text("hello")
+    with pytest.raises(ValueError, match="not a readable torch checkpoint"):
+        load_outcome_encoder(tmp_path / "text.pt")
+    cfg = OutcomeEncoderConfig(**SMALL)
+    path = save_outcome_encoder(tmp_path / "ok.pt", cfg.build_encoder(), cfg)
+    payload = torch.load(path, weights_only=True)
+    torch.save({**payload, "format_version": 2}, tmp_path / "v2.pt")
+    with pytest.raises(ValueError, match="format_version 2"):
+        load_outcome_encoder(tmp_path / "v2.pt")
+    payload["state_dict"]["projection.bias"] += 1.0
+    torch.save(payload, tmp_path / "edited.pt")
+    with pytest.raises(ValueError, match="fingerprint"):
+        load_outcome_encoder(tmp_path / "edited.pt")
+
+
+def test_save_errors(tmp_path, monkeypatch):
+    cfg = OutcomeEncoderConfig(**SMALL)
+    enc = cfg.build_encoder()
+    with pytest.raises(ValueError, match="do not match"):
+        save_outcome_encoder(
+            tmp_path / "x.pt", enc, OutcomeEncoderConfig(**{**SMALL, "embed_dim": 4})
+        )
+    with pytest.raises(TypeError, match=r"extra\['arr'\] is a ndarray"):
+        save_outcome_encoder(tmp_path / "x.pt", enc, cfg, extra={"arr": np.zeros(3)})
+    # A failed write leaves the previous checkpoint in place and no temporary file.
+    path = save_outcome_encoder(tmp_path / "x.pt", enc, cfg, extra={"v": 1})
+
+    def boom(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", boom)
+    with pytest.raises(OSError, match="disk full"):
+        save_outcome_encoder(path, enc, cfg, extra={"v": 2})
+    monkeypatch.undo()
+    assert os.listdir(tmp_path) == ["x.pt"]
+    assert load_outcome_encoder(path)[2] == {"v": 1}
+
+
+def test_fingerprint():
+    cfg = OutcomeEncoderConfig(**SMALL)
+    enc = cfg.build_encoder()
+    fp = encoder_fingerprint(enc)
+    assert len(fp) == 16 and int(fp, 16) >= 0
+    assert encoder_fingerprint(enc) == fp  # deterministic
+    twin = cfg.build_encoder()
+    assert encoder_fingerprint(twin) != fp  # other random weights
+    twin.load_state_dict(enc.state_dict())
+    assert encoder_fingerprint(twin) == fp
+    with torch.no_grad():
+        enc.backbone.point_mlp[0].weight[0, 0] += 1e-3
+    assert encoder_fingerprint(enc) != fp

@@ -1,0 +1,487 @@
+"""CORE's Stage-I outcome encoder ``f_phi``, its auxiliary heads, configs, presets and checkpoints.
+
+The encoder maps an observation ``O`` into an L2-normalised outcome space, ``z = f_phi(O)`` with
+``||z|| = 1``; Stage I trains it with a terminal InfoNCE loss plus two auxiliary heads
+(:class:`OutcomeHeads`) that are dropped afterwards. Stages II and III use the frozen encoder
+alone, loaded with :func:`load_outcome_encoder` and checked with :func:`encoder_fingerprint`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import os
+import tempfile
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any, Literal
+
+import torch
+import torch.nn.functional as F
+from tensordict import NestedKey
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.modules import MLP
+
+from torchrl_core.modules.encoders import PointNetEncoder, StateEncoder
+
+__all__ = [
+    "BACKBONES",
+    "CHECKPOINT_FORMAT",
+    "CHECKPOINT_FORMAT_VERSION",
+    "ENCODER_PRESETS",
+    "OutcomeEncoder",
+    "OutcomeEncoderConfig",
+    "OutcomeHeads",
+    "encoder_fingerprint",
+    "encoder_preset",
+    "load_outcome_encoder",
+    "save_outcome_encoder",
+]
+
+BACKBONES: tuple[str, ...] = ("pointnet", "state")
+CHECKPOINT_FORMAT = "torchrl_core.outcome_encoder"
+CHECKPOINT_FORMAT_VERSION = 1
+
+
+class OutcomeEncoder(nn.Module):
+    """The terminal outcome encoder ``f_phi`` of CORE (Stage I).
+
+    A backbone (e.g. :class:`~torchrl_core.modules.PointNetEncoder`) turns the observation into
+    a feature, a linear projection maps it to ``embed_dim`` and the result is L2-normalised:
+    ``z = f_phi(O) = normalize(W backbone(O) + b)``, so ``||z||_2 = 1`` and ``u^T v`` in the
+    terminal InfoNCE loss (paper Eq. 1) is a cosine similarity. Stage II clusters the ``z`` of
+    successful terminal observations into the goal prototype ``z_goal``; Stage III feeds
+    ``g_t = [z_t; z_goal]`` to the policy.
+
+    Args:
+        backbone: the observation encoder; reads ``[..., *obs_shape]`` and returns
+            ``[..., feature_dim]``.
+        embed_dim: size of the outcome embedding ``z``.
+        feature_dim: size of the backbone's output; defaults to ``backbone.out_dim``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_core.modules import PointNetEncoder
+        >>> f_phi = OutcomeEncoder(PointNetEncoder(hidden_dims=(32, 64), out_dim=128), embed_dim=64)
+        >>> z = f_phi(torch.randn(5, 256, 3))
+        >>> z.shape
+        torch.Size([5, 64])
+        >>> torch.allclose(z.norm(dim=-1), torch.ones(5))
+        True
+    """
+
+    def __init__(
+        self, backbone: nn.Module, embed_dim: int = 64, feature_dim: int | None = None
+    ) -> None:
+        super().__init__()
+        if feature_dim is None:
+            feature_dim = getattr(backbone, "out_dim", None)
+            if feature_dim is None:
+                raise ValueError(
+                    "feature_dim was not given and the backbone has no `out_dim` attribute."
+                )
+        if embed_dim <= 0 or feature_dim <= 0:
+            raise ValueError(
+                f"embed_dim and feature_dim must be positive, got {embed_dim}, {feature_dim}."
+            )
+        self.backbone = backbone
+        self.embed_dim = int(embed_dim)
+        self.feature_dim = int(feature_dim)
+        self.projection = nn.Linear(self.feature_dim, self.embed_dim)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Returns the unit-norm outcome embedding ``z`` of shape ``[..., embed_dim]``."""
+        return F.normalize(self.projection(self.backbone(obs)), dim=-1)
+
+    def as_tensordict_module(
+        self, in_key: NestedKey = "point_cloud", out_key: NestedKey = "z_t"
+    ) -> TensorDictModule:
+        """Wraps this encoder (no heads) as a :class:`~tensordict.nn.TensorDictModule`.
+
+        The module shares its parameters with ``self``; it reads ``in_key`` and writes
+        ``out_key`` for any batch size of the tensordict.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from torchrl_core.modules import encoder_preset
+            >>> f_phi = encoder_preset("cpu").build_encoder()
+            >>> module = f_phi.as_tensordict_module(in_key="point_cloud", out_key="z_t")
+            >>> td = TensorDict({"point_cloud": torch.randn(4, 2, 128, 3)}, batch_size=[4, 2])
+            >>> module(td)["z_t"].shape
+            torch.Size([4, 2, 64])
+        """
+        return TensorDictModule(self, in_keys=[in_key], out_keys=[out_key])
+
+
+class OutcomeHeads(nn.Module):
+    """The two Stage-I auxiliary heads on the outcome embedding ``z`` (paper Eq. 3-4).
+
+    ``time_to_goal`` regresses ``y_ttg = (T - t) / (T - 1)`` in ``[0, 1]`` (a sigmoid output,
+    trained with Smooth-L1); ``terminal_logit`` classifies successful terminal windows (a logit,
+    trained with binary cross-entropy). They live apart from :class:`OutcomeEncoder` because the
+    paper removes them after Stage I.
+
+    Args:
+        embed_dim: size of ``z``.
+        hidden: width of the hidden layer of each head.
+
+    Examples:
+        >>> import torch
+        >>> heads = OutcomeHeads(embed_dim=64, hidden=32)
+        >>> z = torch.nn.functional.normalize(torch.randn(10, 64), dim=-1)
+        >>> ttg, logit = heads(z)
+        >>> ttg.shape, logit.shape
+        (torch.Size([10, 1]), torch.Size([10, 1]))
+        >>> bool(((ttg >= 0) & (ttg <= 1)).all())
+        True
+    """
+
+    def __init__(self, embed_dim: int = 64, hidden: int = 64) -> None:
+        super().__init__()
+        if embed_dim <= 0 or hidden <= 0:
+            raise ValueError(f"embed_dim and hidden must be positive, got {embed_dim}, {hidden}.")
+        self.embed_dim = int(embed_dim)
+        self.ttg_head = self._head(self.embed_dim, int(hidden))
+        self.terminal_head = self._head(self.embed_dim, int(hidden))
+
+    @staticmethod
+    def _head(embed_dim: int, hidden: int) -> MLP:
+        return MLP(
+            in_features=embed_dim, out_features=1, num_cells=[hidden], activation_class=nn.ReLU
+        )
+
+    def time_to_goal(self, z: torch.Tensor) -> torch.Tensor:
+        """Predicted normalised time to goal, ``[..., 1]`` in ``[0, 1]``."""
+        return torch.sigmoid(self.ttg_head(z))
+
+    def terminal_logit(self, z: torch.Tensor) -> torch.Tensor:
+        """Logit of "z is a successful terminal outcome", ``[..., 1]``."""
+        return self.terminal_head(z)
+
+    def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Returns ``(time_to_goal(z), terminal_logit(z))``."""
+        return self.time_to_goal(z), self.terminal_logit(z)
+
+
+def _positive(name: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise ValueError(f"{name} must be a positive int, got {value!r}.")
+
+
+@dataclass(frozen=True)
+class OutcomeEncoderConfig:
+    """Everything needed to rebuild an :class:`OutcomeEncoder` and its :class:`OutcomeHeads`.
+
+    Attributes:
+        obs_key: the observation key the encoder reads (``"point_cloud"`` or ``"state"``).
+        backbone: ``"pointnet"`` (:class:`~torchrl_core.modules.PointNetEncoder`) or ``"state"``
+            (:class:`~torchrl_core.modules.StateEncoder`).
+        hidden_dims: widths of the backbone's hidden layers.
+        feature_dim: size of the backbone's output feature.
+        embed_dim: size of the outcome embedding ``z``.
+        in_dim: input size: channels per point (defaults to 3 for ``"pointnet"``) or the length
+            of the state vector (required for ``"state"``).
+        use_layernorm: LayerNorm after the backbone's linear layers.
+        head_hidden: hidden width of the auxiliary heads.
+
+    Examples:
+        >>> cfg = OutcomeEncoderConfig(hidden_dims=(32, 64, 128), feature_dim=128)
+        >>> cfg.in_dim
+        3
+        >>> OutcomeEncoderConfig.from_dict(cfg.to_dict()) == cfg
+        True
+        >>> cfg.build_encoder().embed_dim
+        64
+    """
+
+    obs_key: str = "point_cloud"
+    backbone: Literal["pointnet", "state"] = "pointnet"
+    hidden_dims: tuple[int, ...] = (64, 128, 256)
+    feature_dim: int = 256
+    embed_dim: int = 64
+    in_dim: int | None = None
+    use_layernorm: bool = True
+    head_hidden: int = 64
+
+    def __post_init__(self) -> None:
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"unknown backbone {self.backbone!r}; accepted values: {BACKBONES}.")
+        hidden_dims = tuple(self.hidden_dims)
+        if not hidden_dims:
+            raise ValueError("hidden_dims must not be empty.")
+        for i, width in enumerate(hidden_dims):
+            _positive(f"hidden_dims[{i}]", width)
+        object.__setattr__(self, "hidden_dims", hidden_dims)
+        for name in ("feature_dim", "embed_dim", "head_hidden"):
+            _positive(name, getattr(self, name))
+        if self.in_dim is None:
+            if self.backbone == "state":
+                raise ValueError(
+                    "the 'state' backbone needs in_dim (the length of the state vector), "
+                    "e.g. encoder_preset('state', in_dim=21)."
+                )
+            object.__setattr__(self, "in_dim", 3)
+        _positive("in_dim", self.in_dim)
+
+    def build_backbone(self) -> nn.Module:
+        """A fresh backbone of this config (random weights)."""
+        kwargs = dict(
+            hidden_dims=self.hidden_dims, out_dim=self.feature_dim, use_layernorm=self.use_layernorm
+        )
+        if self.backbone == "pointnet":
+            return PointNetEncoder(in_channels=self.in_dim, **kwargs)
+        return StateEncoder(in_dim=self.in_dim, **kwargs)
+
+    def build_encoder(self) -> OutcomeEncoder:
+        """A fresh :class:`OutcomeEncoder` of this config (random weights)."""
+        return OutcomeEncoder(self.build_backbone(), self.embed_dim, self.feature_dim)
+
+    def build_heads(self) -> OutcomeHeads:
+        """Fresh :class:`OutcomeHeads` matching this config's ``embed_dim``."""
+        return OutcomeHeads(self.embed_dim, self.head_hidden)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain Python types only (``hidden_dims`` as a list): JSON- and ``weights_only``-safe."""
+        out = dataclasses.asdict(self)
+        out["hidden_dims"] = list(self.hidden_dims)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> OutcomeEncoderConfig:
+        """Inverse of :meth:`to_dict`; unknown keys raise a :class:`ValueError`."""
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - fields)
+        if unknown:
+            raise ValueError(
+                f"unknown OutcomeEncoderConfig fields {unknown}; accepted: {sorted(fields)}."
+            )
+        return cls(**data)
+
+
+ENCODER_PRESETS: Mapping[str, Mapping[str, Any]] = MappingProxyType(
+    {
+        # DP3's PointNet widths, as in the paper.
+        "paper": MappingProxyType(
+            dict(backbone="pointnet", hidden_dims=(64, 128, 256), feature_dim=256, embed_dim=64)
+        ),
+        # Narrower PointNet for 2-core CPUs (about 5x faster training, see NOTES.md).
+        "cpu": MappingProxyType(
+            dict(backbone="pointnet", hidden_dims=(32, 64, 128), feature_dim=128, embed_dim=64)
+        ),
+        # MLP on flat state vectors; needs in_dim.
+        "state": MappingProxyType(
+            dict(
+                obs_key="state",
+                backbone="state",
+                hidden_dims=(256, 256),
+                feature_dim=256,
+                embed_dim=64,
+            )
+        ),
+    }
+)
+"""Keyword arguments of :class:`OutcomeEncoderConfig` for each named preset."""
+
+
+def encoder_preset(name: str, **overrides: Any) -> OutcomeEncoderConfig:
+    """The :class:`OutcomeEncoderConfig` of preset ``name`` (see :data:`ENCODER_PRESETS`).
+
+    Args:
+        name: ``"paper"``, ``"cpu"`` or ``"state"``.
+        **overrides: fields to change, e.g. ``embed_dim=32``; ``"state"`` needs ``in_dim``.
+
+    Examples:
+        >>> encoder_preset("cpu").hidden_dims
+        (32, 64, 128)
+        >>> encoder_preset("state", in_dim=21).obs_key
+        'state'
+    """
+    if name not in ENCODER_PRESETS:
+        raise ValueError(f"unknown encoder preset {name!r}; available: {sorted(ENCODER_PRESETS)}.")
+    return OutcomeEncoderConfig.from_dict({**ENCODER_PRESETS[name], **overrides})
+
+
+def encoder_fingerprint(encoder: nn.Module) -> str:
+    """A short id of the encoder's weights: the first 16 hex chars of a SHA-256.
+
+    The hash covers, for every ``state_dict`` entry (sorted by name), its name, dtype, shape and raw
+    bytes, so it is the same on any device and changes when any weight changes. Stage II stores
+    it with the prototypes and refuses an encoder whose fingerprint differs.
+
+    Examples:
+        >>> import torch
+        >>> enc = encoder_preset("cpu").build_encoder()
+        >>> fp = encoder_fingerprint(enc)
+        >>> len(fp)
+        16
+        >>> with torch.no_grad():
+        ...     _ = enc.projection.bias.add_(1.0)
+        >>> encoder_fingerprint(enc) != fp
+        True
+    """
+    digest = hashlib.sha256()
+    for key, tensor in sorted(encoder.state_dict().items()):
+        tensor = tensor.detach().cpu().contiguous()
+        digest.update(f"{key}|{tensor.dtype}|{tuple(tensor.shape)}|".encode())
+        digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()[:16]
+
+
+_PLAIN_TYPES = (str, int, float, bool, type(None), torch.Tensor)
+
+
+def _check_plain(value: Any, where: str = "extra") -> None:
+    """Raises unless ``value`` loads with ``torch.load(weights_only=True)``."""
+    if isinstance(value, Mapping):
+        for key, item in value.items():
+            _check_plain(key, f"{where} key")
+            _check_plain(item, f"{where}[{key!r}]")
+    elif isinstance(value, (list, tuple)):
+        for i, item in enumerate(value):
+            _check_plain(item, f"{where}[{i}]")
+    elif not isinstance(value, _PLAIN_TYPES):
+        raise TypeError(
+            f"{where} is a {type(value).__name__}; checkpoints hold only str, int, float, bool, "
+            "None, tensors, and lists / tuples / dicts of those."
+        )
+
+
+def _check_matches(encoder: OutcomeEncoder, config: OutcomeEncoderConfig) -> None:
+    with torch.device("meta"):
+        reference = config.build_encoder().state_dict()
+    actual = encoder.state_dict()
+    shapes = {k: tuple(v.shape) for k, v in actual.items()}
+    if shapes != {k: tuple(v.shape) for k, v in reference.items()}:
+        raise ValueError(
+            "the encoder's parameters do not match those that config.build_encoder() makes; "
+            "save the config the encoder was built from."
+        )
+
+
+def save_outcome_encoder(
+    path: str | os.PathLike,
+    encoder: OutcomeEncoder,
+    config: OutcomeEncoderConfig,
+    extra: dict | None = None,
+) -> Path:
+    """Writes ``encoder`` (no heads) and its ``config`` to one torch file, atomically.
+
+    The file holds ``{"format", "format_version", "config", "state_dict", "fingerprint",
+    "extra"}``; it is first written to a temporary file in the same folder and then moved over
+    ``path`` with :func:`os.replace`, so a reader never sees a half-written checkpoint.
+
+    Args:
+        path: destination file; parent folders are created.
+        encoder: the encoder; it must have been built from ``config``.
+        config: the encoder's config.
+        extra: optional metadata (task, step, losses...): str, int, float, bool, None, tensors,
+            and lists / tuples / dicts of those.
+
+    Returns:
+        the path written.
+
+    Examples:
+        >>> import tempfile, os, torch
+        >>> cfg = encoder_preset("cpu")
+        >>> enc = cfg.build_encoder()
+        >>> path = os.path.join(tempfile.mkdtemp(), "f_phi.pt")
+        >>> _ = save_outcome_encoder(path, enc, cfg, extra={"task": "drawer-open"})
+        >>> enc2, cfg2, extra = load_outcome_encoder(path)
+        >>> cfg2 == cfg, extra["task"], encoder_fingerprint(enc2) == encoder_fingerprint(enc)
+        (True, 'drawer-open', True)
+    """
+    _check_matches(encoder, config)
+    extra = {} if extra is None else dict(extra)
+    _check_plain(extra)
+    state_dict = {k: v.detach().cpu() for k, v in encoder.state_dict().items()}
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "format_version": CHECKPOINT_FORMAT_VERSION,
+        "config": config.to_dict(),
+        "state_dict": state_dict,
+        "fingerprint": encoder_fingerprint(encoder),
+        "extra": extra,
+    }
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _read_checkpoint(path: Path, map_location: Any) -> dict[str, Any]:
+    if not path.is_file():
+        raise FileNotFoundError(f"no outcome-encoder checkpoint at {str(path)!r}.")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # garbage raises UnpicklingError, KeyError, EOFError, RuntimeError...
+        raise ValueError(
+            f"{str(path)!r} is not a readable torch checkpoint (map_location={map_location!r}): {err}"
+        ) from err
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise ValueError(
+            f"{str(path)!r} is not an outcome-encoder checkpoint (format {found!r}, "
+            f"expected {CHECKPOINT_FORMAT!r}); write one with save_outcome_encoder."
+        )
+    version = payload.get("format_version")
+    if version != CHECKPOINT_FORMAT_VERSION:
+        raise ValueError(
+            f"{str(path)!r} has format_version {version!r}; this version of torchrl_core reads "
+            f"only version {CHECKPOINT_FORMAT_VERSION}."
+        )
+    return payload
+
+
+def load_outcome_encoder(
+    path: str | os.PathLike, map_location: Any = "cpu"
+) -> tuple[OutcomeEncoder, OutcomeEncoderConfig, dict]:
+    """Reads a checkpoint written by :func:`save_outcome_encoder`.
+
+    The weights are checked against the fingerprint stored in the file. The encoder is returned
+    in training mode, as :meth:`torch.nn.Module.load_state_dict` leaves it; call ``.eval()`` and
+    ``.requires_grad_(False)`` to freeze it for Stages II and III.
+
+    Args:
+        path: the checkpoint file.
+        map_location: where to put the tensors (as in :func:`torch.load`).
+
+    Returns:
+        ``(encoder, config, extra)``.
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+        ValueError: not a torch file, not an outcome-encoder checkpoint, an unknown
+            ``format_version``, or weights that do not match the stored fingerprint.
+
+    Examples:
+        >>> load_outcome_encoder("/nonexistent/f_phi.pt")
+        Traceback (most recent call last):
+        ...
+        FileNotFoundError: no outcome-encoder checkpoint at '/nonexistent/f_phi.pt'.
+    """
+    path = Path(path)
+    payload = _read_checkpoint(path, map_location)
+    config = OutcomeEncoderConfig.from_dict(payload["config"])
+    encoder = config.build_encoder()
+    encoder.load_state_dict(payload["state_dict"])
+    encoder.to(next(iter(payload["state_dict"].values())).device)
+    stored = payload.get("fingerprint")
+    if stored is not None and stored != encoder_fingerprint(encoder):
+        raise ValueError(
+            f"{str(path)!r}: the weights do not match the stored fingerprint {stored!r} "
+            "(corrupted or edited file)."
+        )
+    return encoder, config, payload.get("extra") or {}

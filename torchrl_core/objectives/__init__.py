@@ -1,0 +1,25 @@
+"""TorchRL losses of CORE Stage I (terminal outcome representation learning, paper Eq. 1-4).
+
+- :class:`TerminalNCELoss`: symmetric terminal InfoNCE with explicit (and optionally in-batch,
+  task-masked) negatives (Eq. 1-2).
+- :class:`TimeToGoalLoss`: masked Smooth-L1 regression of the normalised time to goal (Eq. 3).
+- :class:`TerminalClassificationLoss`: BCE on the terminal-window head (Eq. 3).
+- :class:`OutcomeRepresentationLoss`: their weighted sum (Eq. 4), sharing one step embedding.
+
+Each is a :class:`~torchrl.objectives.LossModule` returning ``loss_*`` entries, usable alone
+(e.g. as an auxiliary representation loss of another agent).
+"""
+
+from __future__ import annotations
+
+from torchrl_core.objectives.outcome_representation import OutcomeRepresentationLoss
+from torchrl_core.objectives.terminal_classification import TerminalClassificationLoss
+from torchrl_core.objectives.terminal_nce import TerminalNCELoss
+from torchrl_core.objectives.time_to_goal import TimeToGoalLoss
+
+__all__ = [
+    "OutcomeRepresentationLoss",
+    "TerminalClassificationLoss",
+    "TerminalNCELoss",
+    "TimeToGoalLoss",
+]
