@@ -32,7 +32,7 @@ from torchrl_core.data import (
 )
 from torchrl_core.modules import encoder_preset
 from torchrl_core.objectives import OutcomeRepresentationLoss
-from torchrl_core.pipeline import OutcomeTrainingConfig, train_outcome_encoder
+from torchrl_core.pipeline import TRAINING_PRESETS, OutcomeTrainingConfig, train_outcome_encoder
 
 
 def ensure_demos(root: Path, task: str) -> list[Path]:
@@ -50,7 +50,15 @@ def ensure_demos(root: Path, task: str) -> list[Path]:
 
 
 def throughput(
-    datasets, obs_key, preset, *, num_points=None, batch_size=32, num_negatives=16, steps=8
+    datasets,
+    obs_key,
+    preset,
+    *,
+    num_points=None,
+    batch_size=32,
+    num_negatives=16,
+    steps=8,
+    num_step_frames=8,
 ):
     data = [DemoDataset(p) for p in datasets]
     rb = make_terminal_contrastive_buffer(
@@ -59,6 +67,7 @@ def throughput(
         batch_size=batch_size,
         num_negatives=num_negatives,
         num_points=num_points,
+        num_step_frames=num_step_frames,
     )
     in_dim = build_outcome_frames(data[:1], obs_key).get(obs_key).shape[-1]
     cfg = encoder_preset(
@@ -99,16 +108,23 @@ def main() -> None:
 
     if not args.skip_throughput:
         print(
-            "\nStage-I throughput (batch 32, M = 16 negatives: 19 observations encoded per sample)"
+            "\nStage-I throughput (batch 32; per sample: anchor, positive, M negatives, K=8 aux frames)"
         )
         rows = [
-            ("point cloud, cpu preset (32-64-128), 256 pts", "point_cloud", "cpu", 256),
-            ("point cloud, paper preset (64-128-256), 512 pts", "point_cloud", "paper", None),
-            ("state, state preset (256-256)", "state", "state", None),
+            ("point cloud, cpu preset (32-64-128), 128 pts, M=8", "point_cloud", "cpu", 128, 8),
+            ("point cloud, cpu preset (32-64-128), 256 pts, M=16", "point_cloud", "cpu", 256, 16),
+            (
+                "point cloud, paper preset (64-128-256), 512 pts, M=16",
+                "point_cloud",
+                "paper",
+                None,
+                16,
+            ),
+            ("state, state preset (256-256), M=8", "state", "state", None, 8),
         ]
         base = None
-        for name, key, preset, pts in rows:
-            rate = throughput(datasets, key, preset, num_points=pts)
+        for name, key, preset, pts, m in rows:
+            rate = throughput(datasets, key, preset, num_points=pts, num_negatives=m)
             base = base or rate
             print(f"  {name:<50} {rate:>9.1f} samples/s  ({rate / base:.2f}x)")
 
@@ -116,9 +132,7 @@ def main() -> None:
         cfg = OutcomeTrainingConfig(
             data=[str(p) for p in datasets],
             out=str(Path(tmp) / "run"),
-            obs_key="point_cloud",
-            preset="cpu",
-            num_points=256,
+            **TRAINING_PRESETS["cpu"],
             max_steps=100_000,
             max_minutes=args.minutes,
             eval_fraction=0.2,

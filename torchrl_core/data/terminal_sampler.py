@@ -154,7 +154,7 @@ def build_outcome_frames(
 
 
 class TerminalContrastiveSampler(Sampler):
-    """Draws Stage-I index rows ``[anchor, positive, M negatives, step]`` over outcome frames.
+    """Draws Stage-I index rows ``[anchor, positive, M negatives, K steps]`` over outcome frames.
 
     Per sample: a task (uniformly among tasks with successful demos), an anchor in one of its
     successful terminal windows, a positive in another demo's terminal window when the task has
@@ -183,8 +183,14 @@ class TerminalContrastiveSampler(Sampler):
         *,
         num_negatives: int = 16,
         negative_mix: Mapping[str, float] | None = None,
+        num_step_frames: int = 1,
         seed: int = 0,
     ) -> None:
+        if not isinstance(num_step_frames, int) or num_step_frames < 1:
+            raise ValueError(
+                f"num_step_frames must be a positive integer, got {num_step_frames!r}."
+            )
+        self.num_step_frames = num_step_frames
         mix = dict(
             negative_mix
             or {"non_terminal": 0.5, "failed_terminal": 0.25, "other_task_terminal": 0.25}
@@ -261,7 +267,7 @@ class TerminalContrastiveSampler(Sampler):
         for s in sources.unique().tolist():
             where = sources == s
             negatives[where] = self._draw(pools[s], int(where.sum()))
-        step = torch.randint(self._num_frames, (1,), generator=g)
+        step = torch.randint(self._num_frames, (self.num_step_frames,), generator=g)
         row = torch.cat([terminal[anchor_pos : anchor_pos + 1], positive, negatives, step])
         return row, sources
 
@@ -306,27 +312,28 @@ class TerminalContrastiveSampler(Sampler):
 
 
 class ContrastiveBatchTransform(Transform):
-    """Splits gathered ``[B, 2 + M + 1]`` outcome frames into the Stage-I loss keys.
+    """Splits gathered ``[B, 2 + M + K]`` outcome frames into the Stage-I loss keys.
 
     Output: ``("anchor", key)``, ``("positive", key)`` ``[B, ...]``, ``("negatives", key)``
     ``[B, M, ...]``, ``"task_id"`` ``[B]``, ``("step", key)``, ``"time_to_goal"``, ``"ttg_valid"``,
-    ``"is_terminal"`` ``[B, 1]``. (The source of each negative is in the sample info:
+    ``"is_terminal"`` ``[B, 1]`` (``[B, K, ...]`` and ``[B, K, 1]`` when ``num_step_frames`` K > 1). (The source of each negative is in the sample info:
     ``rb.sample(return_info=True)[1]["negative_source"]``.)
     """
 
-    def __init__(self, obs_key: NestedKey = "point_cloud") -> None:
+    def __init__(self, obs_key: NestedKey = "point_cloud", num_step_frames: int = 1) -> None:
         super().__init__(in_keys=[obs_key], out_keys=[])
         self.obs_key = obs_key
+        self.num_step_frames = num_step_frames
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        key = self.obs_key
+        key, k = self.obs_key, self.num_step_frames
         obs = tensordict.get(key)
-        step = tensordict[:, -1]
+        step = tensordict[:, -1] if k == 1 else tensordict[:, -k:]
         out = TensorDict(
             {
                 ("anchor", key): obs[:, 0],
                 ("positive", key): obs[:, 1],
-                ("negatives", key): obs[:, 2:-1],
+                ("negatives", key): obs[:, 2:-k],
                 "task_id": tensordict.get("task_id")[:, 0],
                 ("step", key): step.get(key),
                 "time_to_goal": step.get("time_to_goal"),
@@ -347,6 +354,7 @@ def make_terminal_contrastive_buffer(
     num_negatives: int = 16,
     negative_mix: Mapping[str, float] | None = None,
     num_points: int | None = None,
+    num_step_frames: int = 1,
     seed: int = 0,
 ) -> ReplayBuffer:
     """A TorchRL replay buffer yielding Stage-I batches from demo datasets.
@@ -360,11 +368,15 @@ def make_terminal_contrastive_buffer(
     """
     frames = build_outcome_frames(datasets, obs_key, window=window, num_points=num_points)
     sampler = TerminalContrastiveSampler(
-        frames, num_negatives=num_negatives, negative_mix=negative_mix, seed=seed
+        frames,
+        num_negatives=num_negatives,
+        negative_mix=negative_mix,
+        num_step_frames=num_step_frames,
+        seed=seed,
     )
     return ReplayBuffer(
         storage=TensorStorage(frames),
         sampler=sampler,
         batch_size=batch_size,
-        transform=ContrastiveBatchTransform(obs_key),
+        transform=ContrastiveBatchTransform(obs_key, num_step_frames),
     )

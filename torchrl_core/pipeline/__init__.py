@@ -8,12 +8,14 @@ from torchrl_core.pipeline.outcome_diagnostics import (
     plot_outcome_embeddings,
 )
 from torchrl_core.pipeline.outcome_training import (
+    TRAINING_PRESETS,
     OutcomeTrainingConfig,
     OutcomeTrainingResult,
     train_outcome_encoder,
 )
 
 __all__ = [
+    "TRAINING_PRESETS",
     "OutcomeTrainingConfig",
     "OutcomeTrainingResult",
     "embed_frames",

@@ -42,7 +42,22 @@ from torchrl_core.modules import (
 from torchrl_core.objectives import OutcomeRepresentationLoss
 from torchrl_core.pipeline.outcome_diagnostics import evaluate_outcome_encoder
 
-__all__ = ["OutcomeTrainingConfig", "OutcomeTrainingResult", "train_outcome_encoder"]
+__all__ = [
+    "TRAINING_PRESETS",
+    "OutcomeTrainingConfig",
+    "OutcomeTrainingResult",
+    "train_outcome_encoder",
+]
+
+TRAINING_PRESETS: dict[str, dict[str, Any]] = {
+    # Meets the held-out targets (terminal AUROC >= 0.95, time-to-goal MAE <= 0.10) in 5 CPU
+    # minutes on one task's 50 action-free demos (benchmarks/README.md).
+    "cpu": {"preset": "cpu", "obs_key": "point_cloud", "num_points": 128, "num_negatives": 8},
+    # DP3's encoder widths and cloud size, for GPU users.
+    "paper": {"preset": "paper", "obs_key": "point_cloud", "num_points": 512, "num_negatives": 16},
+    "state": {"preset": "state", "obs_key": "state", "num_points": None, "num_negatives": 8},
+}
+"""Stage-I settings by scale: encoder preset, observation, cloud size and ``M``."""
 
 STAGE1_KINDS = ("action_free", "failed")  # Stage I never reads the robot demos
 
@@ -64,6 +79,7 @@ class OutcomeTrainingConfig:
             ``num_points``-point FPS cloud.
         window: ``w``, the terminal window.
         num_negatives: ``M``.
+        num_step_frames: ``K`` frames per sample for the auxiliary heads.
         negative_mix: weights of the negative sources.
         in_batch_negatives: also contrast against the other samples of the batch (other tasks).
         batch_size, lr, weight_decay: optimisation.
@@ -85,7 +101,8 @@ class OutcomeTrainingConfig:
     encoder: dict[str, Any] = field(default_factory=dict)
     num_points: int | None = None
     window: int = DEFAULT_TERMINAL_WINDOW
-    num_negatives: int = 16
+    num_negatives: int = 8
+    num_step_frames: int = 8
     negative_mix: dict[str, float] | None = None
     in_batch_negatives: bool = True
     batch_size: int = 32
@@ -241,13 +258,17 @@ def train_outcome_encoder(
     )
     train_frames, eval_frames = _split_frames(frames, cfg.eval_fraction, cfg.seed)
     sampler = TerminalContrastiveSampler(
-        train_frames, num_negatives=cfg.num_negatives, negative_mix=cfg.negative_mix, seed=cfg.seed
+        train_frames,
+        num_negatives=cfg.num_negatives,
+        negative_mix=cfg.negative_mix,
+        num_step_frames=cfg.num_step_frames,
+        seed=cfg.seed,
     )
     buffer = ReplayBuffer(
         storage=TensorStorage(train_frames),
         sampler=sampler,
         batch_size=cfg.batch_size,
-        transform=ContrastiveBatchTransform(cfg.obs_key),
+        transform=ContrastiveBatchTransform(cfg.obs_key, cfg.num_step_frames),
     )
 
     enc_cfg = cfg.encoder_config(in_dim=frames.get(cfg.obs_key).shape[-1])
@@ -324,7 +345,9 @@ def train_outcome_encoder(
         if step % cfg.log_every == 0 or step == 1:
             scalars = {k: float(v.detach()) for k, v in metrics.items()}
             scalars["loss_total"] = float(total.detach())
-            bar.set_postfix(loss=f"{float(total):.3f}", acc=f"{scalars.get('nce_accuracy', 0):.2f}")
+            bar.set_postfix(
+                loss=f"{scalars['loss_total']:.3f}", acc=f"{scalars.get('nce_accuracy', 0):.2f}"
+            )
             if logger is not None:
                 for k, v in scalars.items():
                     logger.log_scalar(f"train/{k}", v, step=step)
