@@ -17,6 +17,8 @@ Subcommands:
   generate   generate Meta-World demonstrations (robot, action-free, failed) to disk
   train-encoder
              Stage I: train the outcome encoder on action-free (and failed) demos
+  build-prototypes
+             Stage II: build each task's goal prototype from its action-free demos
   info       describe a demonstration dataset (or every dataset under a folder)
   tasks      list the 50 Meta-World v3 tasks, their difficulty group and instruction
 
@@ -161,7 +163,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
 
 
 def _add_train_encoder(sub: argparse._SubParsersAction) -> None:
-    from torchrl_core.pipeline import OutcomeTrainingConfig
+    from torchrl_core.pipeline import TRAINING_PRESETS, OutcomeTrainingConfig
 
     d = OutcomeTrainingConfig(data=[], out="")
     p = sub.add_parser(
@@ -181,20 +183,33 @@ def _add_train_encoder(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="runs/encoder", help="run folder")
     p.add_argument("--tasks", nargs="+", default=None, help="only these tasks (default: all found)")
     p.add_argument(
-        "--obs-key", default=d.obs_key, help="observation the encoder reads: point_cloud or state"
+        "--preset",
+        default="cpu",
+        choices=sorted(TRAINING_PRESETS),
+        help="scale: cpu (small PointNet, 128 points, M=8), paper (DP3 widths, 512 points, "
+        "M=16) or state (MLP on 'state')",
     )
     p.add_argument(
-        "--preset", default=d.preset, choices=["cpu", "paper", "state"], help="encoder size"
+        "--obs-key", default=None, help="observation the encoder reads (default: the preset's)"
     )
     p.add_argument(
         "--num-points",
         type=int,
-        default=256,
-        help="points per cloud (prefix of the stored FPS order)",
+        default=None,
+        help="points per cloud, a prefix of the stored FPS order (default: the preset's)",
     )
     p.add_argument("--window", type=int, default=d.window, help="w, the terminal window")
     p.add_argument(
-        "--num-negatives", type=int, default=d.num_negatives, help="M, negatives per anchor"
+        "--num-negatives",
+        type=int,
+        default=None,
+        help="M, negatives per anchor (default: preset's)",
+    )
+    p.add_argument(
+        "--num-step-frames",
+        type=int,
+        default=d.num_step_frames,
+        help="K frames per sample for the auxiliary heads",
     )
     p.add_argument(
         "--no-in-batch-negatives",
@@ -230,17 +245,21 @@ def _add_train_encoder(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_train_encoder(args: argparse.Namespace) -> int:
-    from torchrl_core.pipeline import OutcomeTrainingConfig, train_outcome_encoder
+    from torchrl_core.pipeline import TRAINING_PRESETS, OutcomeTrainingConfig, train_outcome_encoder
 
+    preset = TRAINING_PRESETS[args.preset]
+    obs_key = args.obs_key or preset["obs_key"]
+    num_points = args.num_points if args.num_points is not None else preset["num_points"]
     cfg = OutcomeTrainingConfig(
         data=args.data,
         out=args.out,
         tasks=args.tasks,
-        obs_key=args.obs_key,
-        preset=args.preset,
-        num_points=args.num_points if args.obs_key == "point_cloud" else None,
+        obs_key=obs_key,
+        preset=preset["preset"],
+        num_points=num_points if obs_key == "point_cloud" else None,
         window=args.window,
-        num_negatives=args.num_negatives,
+        num_negatives=args.num_negatives or preset["num_negatives"],
+        num_step_frames=args.num_step_frames,
         in_batch_negatives=not args.no_in_batch_negatives,
         batch_size=args.batch_size,
         lr=args.lr,
@@ -266,6 +285,100 @@ def _cmd_train_encoder(args: argparse.Namespace) -> int:
         value = diag.get(key)
         print(f"{key:<24} {'n/a' if value is None else f'{value:.3f}'}")
     print(f"embeddings   -> {diag.get('plot')}")
+    return 0
+
+
+def _add_build_prototypes(sub: argparse._SubParsersAction) -> None:
+    from torchrl_core.prototypes import PROTOTYPE_METHODS
+
+    p = sub.add_parser(
+        "build-prototypes",
+        help="Stage II: build the goal prototypes",
+        description=(
+            "Build CORE's goal prototypes (Stage II): encode the successful terminal windows of "
+            "each task's action-free demos under --data with the frozen Stage-I encoder, "
+            "cluster them with K-Means, keep the Top-K clusters by cardinality and average "
+            "their centres (paper, eq. 5). Writes one file, loadable with "
+            "torchrl_core.prototypes.GoalPrototypeBank.load, that records the encoder's "
+            "fingerprint. --obs-key, --window and --num-points default to the encoder's Stage-I "
+            "settings."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument(
+        "--encoder", default="runs/encoder/encoder.pt", help="Stage-I encoder checkpoint"
+    )
+    p.add_argument("--data", nargs="+", default=["data/demos"], help="dataset folders or roots")
+    p.add_argument("--out", default="runs/prototypes.pt", help="output file")
+    p.add_argument(
+        "--tasks", nargs="+", default=None, help="only these tasks; unset: every task found"
+    )
+    p.add_argument(
+        "--method",
+        default="topk",
+        choices=PROTOTYPE_METHODS,
+        help="topk: eq. 5; mean: mean of all terminal embeddings; random: one of them",
+    )
+    p.add_argument("--num-clusters", type=int, default=8, help="K-Means clusters")
+    p.add_argument("--top-k", type=int, default=3, help="clusters kept, by cardinality")
+    p.add_argument("--obs-key", default=None, help="observation to encode; unset: the encoder's")
+    p.add_argument(
+        "--window", type=int, default=None, help="w, the terminal window; unset: Stage I's"
+    )
+    p.add_argument(
+        "--num-points",
+        type=int,
+        default=None,
+        help="points per cloud, prefix of the stored FPS order; unset: Stage I's",
+    )
+    p.add_argument("--seed", type=int, default=0, help="K-Means seed (and the draw of 'random')")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    p.set_defaults(func=_cmd_build_prototypes)
+
+
+def _cmd_build_prototypes(args: argparse.Namespace) -> int:
+    from torchrl_core.data import DEFAULT_TERMINAL_WINDOW
+    from torchrl_core.modules import load_outcome_encoder
+    from torchrl_core.prototypes import GoalPrototypeBank
+
+    if os.path.exists(args.out) and not args.overwrite:
+        raise FileExistsError(f"{args.out} already exists; pass --overwrite to replace it.")
+    encoder, config, extra = load_outcome_encoder(args.encoder)
+    encoder.eval().requires_grad_(False)
+    stage1 = extra.get("stage1") or {}
+    obs_key = args.obs_key or stage1.get("obs_key") or config.obs_key
+    window = args.window if args.window is not None else stage1.get("window")
+    window = DEFAULT_TERMINAL_WINDOW if window is None else window
+    num_points = args.num_points if args.num_points is not None else stage1.get("num_points")
+    bank = GoalPrototypeBank.build(
+        encoder,
+        args.data,
+        obs_key=obs_key,
+        method=args.method,
+        num_clusters=args.num_clusters,
+        top_k=args.top_k,
+        window=window,
+        seed=args.seed,
+        encoder_path=args.encoder,
+        num_points=num_points,
+        tasks=_expand_tasks(args.tasks) if args.tasks else None,
+    )
+    path = bank.save(args.out, overwrite=args.overwrite)
+    print(
+        f"encoder {bank.encoder_fingerprint} ({args.encoder}), obs_key={obs_key}, w={window}, "
+        f"num_points={num_points}, method={args.method}"
+    )
+    for task in bank.tasks:
+        info = bank.metadata["tasks"][task]
+        line = f"{task:<28} {info['num_embeddings']:>6} terminal embeddings"
+        if args.method == "topk":
+            sizes = ",".join(map(str, info["cluster_sizes"]))
+            line += (
+                f"  K={info['num_clusters']} clusters (sizes {sizes})"
+                f"  top-{info['top_k']} sizes {','.join(map(str, info['selected_sizes']))}"
+            )
+        print(line)
+    print(f"prototypes ({len(bank)} tasks, D={bank.dim}) -> {path}")
     return 0
 
 
@@ -338,6 +451,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="<subcommand>")
     _add_generate(sub)
     _add_train_encoder(sub)
+    _add_build_prototypes(sub)
     _add_info(sub)
     _add_tasks(sub)
     return parser

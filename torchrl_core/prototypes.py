@@ -1,0 +1,829 @@
+"""CORE's Stage II: task-level goal prototypes from successful terminal outcomes.
+
+After Stage I the outcome encoder ``f_phi`` is frozen and the successful terminal observations
+of each task's action-free demos are encoded into ``{z_i*}_{i=1..N}``. K-Means groups them, the
+clusters are ranked by cardinality and the Top-K dominant ones are kept; their centres ``c_k``
+are the task's *multiple prototypes*, and the single goal prototype is (paper, equation 5)::
+
+    z_goal = mean_{k in S_K} c_k / || mean_{k in S_K} c_k ||_2
+
+The pieces, each usable alone:
+
+- :func:`build_goal_prototype` (and :func:`fit_goal_prototype`, which also reports the cluster
+  sizes): equation 5 on a ``[N, D]`` tensor, plus the two Table-4 baselines ``"mean"`` (the
+  normalised mean of all embeddings) and ``"random"`` (one terminal embedding);
+- :func:`terminal_embeddings`: the frozen encoder's embeddings of the successful terminal windows
+  of demo datasets;
+- :class:`GoalPrototypeBank`: one prototype per task, with the encoder's fingerprint and the
+  construction settings, saved to and loaded from one torch file (``torchrl-core
+  build-prototypes`` writes one).
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+import tempfile
+import warnings
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+from torch import nn
+from torchrl import torchrl_logger
+
+from torchrl_core.data.dataset import DemoDataset, find_demo_datasets, read_metadata
+from torchrl_core.data.terminal_sampler import DEFAULT_TERMINAL_WINDOW, build_outcome_frames
+from torchrl_core.envs.tasks import resolve_task_name, task_id
+from torchrl_core.modules.outcome import encoder_fingerprint
+from torchrl_core.pipeline.outcome_diagnostics import embed_frames
+
+__all__ = [
+    "PROTOTYPE_FORMAT",
+    "PROTOTYPE_FORMAT_VERSION",
+    "PROTOTYPE_METHODS",
+    "GoalPrototypeBank",
+    "GoalPrototypeFit",
+    "build_goal_prototype",
+    "fit_goal_prototype",
+    "terminal_embeddings",
+]
+
+PROTOTYPE_FORMAT = "torchrl_core.goal_prototypes"
+PROTOTYPE_FORMAT_VERSION = 1
+PROTOTYPE_METHODS: tuple[str, ...] = ("topk", "mean", "random")
+"""``"topk"``: equation 5 (K-Means, Top-K clusters by cardinality, averaged centres);
+``"mean"``: normalised mean of all terminal embeddings; ``"random"``: one terminal embedding
+drawn with the seed (the three rows of the paper's Table 4)."""
+
+Method = Literal["topk", "mean", "random"]
+
+_NORM_EPS = 1e-12
+
+
+# --------------------------------------------------------------------------------------------
+# Equation 5
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class GoalPrototypeFit:
+    """What :func:`fit_goal_prototype` computed.
+
+    Attributes:
+        prototype: ``z_goal``, ``[D]``, unit norm.
+        centres: the selected prototypes, ``[k, D]``, each unit norm, biggest cluster first
+            (``"topk"``: the Top-K cluster centres; ``"mean"`` / ``"random"``: ``prototype`` as one
+            row).
+        cluster_sizes: the size of every K-Means cluster, biggest first (``"topk"``; for the
+            others, ``(N,)`` and ``(1,)``).
+        selected: the selected clusters' indices into ``cluster_sizes`` order, i.e.
+            ``(0, ..., k - 1)`` (``"random"``: the index of the chosen embedding).
+        method, num_clusters, top_k: the settings actually used.
+    """
+
+    prototype: torch.Tensor
+    centres: torch.Tensor
+    cluster_sizes: tuple[int, ...]
+    selected: tuple[int, ...]
+    method: str
+    num_clusters: int
+    top_k: int
+
+    @property
+    def selected_sizes(self) -> tuple[int, ...]:
+        """Sizes of the selected clusters, biggest first."""
+        if self.method == "random":
+            return (1,)
+        return self.cluster_sizes[: len(self.selected)]
+
+
+def _check_embeddings(embeddings: Any) -> torch.Tensor:
+    if not isinstance(embeddings, torch.Tensor):
+        raise TypeError(f"embeddings must be a torch.Tensor, got {type(embeddings).__name__}.")
+    if embeddings.ndim != 2:
+        raise ValueError(
+            f"embeddings must be a 2-D [N, D] tensor, got shape {tuple(embeddings.shape)}."
+        )
+    if embeddings.shape[0] == 0 or embeddings.shape[1] == 0:
+        raise ValueError(
+            f"embeddings is empty (shape {tuple(embeddings.shape)}); a goal prototype needs at "
+            "least one successful terminal embedding."
+        )
+    if not embeddings.is_floating_point():
+        raise ValueError(f"embeddings must be floating point, got {embeddings.dtype}.")
+    if not bool(torch.isfinite(embeddings).all()):
+        bad = int((~torch.isfinite(embeddings)).any(-1).sum())
+        raise ValueError(f"embeddings hold non-finite values (NaN or inf) in {bad} row(s).")
+    return embeddings
+
+
+def _check_int(name: str, value: Any, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}.")
+    return value
+
+
+def _normalise(v: torch.Tensor, what: str) -> torch.Tensor:
+    norm = v.norm(dim=-1, keepdim=True)
+    if bool((norm < _NORM_EPS).any()):
+        raise ValueError(
+            f"{what} has zero norm and cannot be L2-normalised (the embeddings cancel out)."
+        )
+    return v / norm
+
+
+def _kmeans_labels(
+    x: torch.Tensor, num_clusters: int, seed: int, n_init: int | str
+) -> torch.Tensor:
+    from sklearn.cluster import KMeans
+    from sklearn.exceptions import ConvergenceWarning
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ConvergenceWarning)
+        kmeans = KMeans(n_clusters=num_clusters, random_state=seed, n_init=n_init)
+        labels = kmeans.fit_predict(x.detach().cpu().double().numpy())
+    for w in caught:  # e.g. fewer distinct points than clusters
+        if issubclass(w.category, ConvergenceWarning):
+            torchrl_logger.warning(f"K-Means: {w.message}")
+    return torch.as_tensor(labels, dtype=torch.long)
+
+
+def fit_goal_prototype(
+    embeddings: torch.Tensor,
+    *,
+    method: Method = "topk",
+    num_clusters: int = 8,
+    top_k: int = 3,
+    seed: int = 0,
+    n_init: int | str = 10,
+) -> GoalPrototypeFit:
+    """Computes a goal prototype and reports how (see :func:`build_goal_prototype`).
+
+    Centres are the means of each cluster's members (recomputed from the K-Means labels, so they
+    match the cardinalities exactly). Clusters are ranked by cardinality, ties broken by which
+    cluster's first member comes first in ``embeddings`` (independent of K-Means' label order).
+    Clusters that K-Means leaves empty (fewer distinct embeddings than ``num_clusters``) are never
+    selected; if fewer than ``top_k`` clusters are non-empty, those are used (with a logged
+    warning).
+
+    Examples:
+        >>> import torch
+        >>> z = torch.nn.functional.normalize(torch.eye(4)[[0] * 6 + [1] * 3 + [2]], dim=-1)
+        >>> fit = fit_goal_prototype(z, num_clusters=3, top_k=2)
+        >>> fit.cluster_sizes, fit.selected_sizes
+        ((6, 3, 1), (6, 3))
+        >>> fit.prototype
+        tensor([0.7071, 0.7071, 0.0000, 0.0000])
+    """
+    x = _check_embeddings(embeddings)
+    if method not in PROTOTYPE_METHODS:
+        raise ValueError(f"unknown method {method!r}; accepted values: {PROTOTYPE_METHODS}.")
+    _check_int("seed", seed, minimum=0)
+    n = x.shape[0]
+    if method == "mean":
+        proto = _normalise(x.mean(0), "the mean of the embeddings")
+        return GoalPrototypeFit(proto, proto[None], (n,), (0,), method, 1, 1)
+    if method == "random":
+        index = int(torch.randint(n, (1,), generator=torch.Generator().manual_seed(seed)))
+        proto = _normalise(x[index], f"embedding {index}")
+        return GoalPrototypeFit(proto, proto[None], (1,), (index,), method, 1, 1)
+    _check_int("num_clusters", num_clusters)
+    _check_int("top_k", top_k)
+    if num_clusters > n:
+        raise ValueError(
+            f"num_clusters K={num_clusters} is larger than the number of embeddings N={n}; "
+            f"choose num_clusters <= {n}."
+        )
+    if top_k > num_clusters:
+        raise ValueError(
+            f"top_k={top_k} is larger than num_clusters={num_clusters}; choose top_k in "
+            f"[1, {num_clusters}]."
+        )
+    labels = _kmeans_labels(x, num_clusters, seed, n_init)
+    sizes = torch.bincount(labels, minlength=num_clusters)
+    first = torch.full((num_clusters,), n, dtype=torch.long)
+    first.scatter_reduce_(0, labels, torch.arange(n), reduce="amin")
+    order = sorted(range(num_clusters), key=lambda k: (-int(sizes[k]), int(first[k]), k))
+    non_empty = [k for k in order if sizes[k] > 0]
+    chosen = non_empty[:top_k]
+    if len(chosen) < top_k:
+        torchrl_logger.warning(
+            f"only {len(non_empty)} of the {num_clusters} K-Means clusters are non-empty (too "
+            f"few distinct embeddings); using top_k={len(chosen)} instead of {top_k}."
+        )
+    xf = x.to(torch.float64)
+    centres = torch.stack([xf[labels.to(x.device) == k].mean(0) for k in chosen])
+    proto = _normalise(centres.mean(0), "the mean of the selected cluster centres").to(x.dtype)
+    selected = _normalise(centres, "a cluster centre").to(x.dtype)
+    return GoalPrototypeFit(
+        prototype=proto,
+        centres=selected,
+        cluster_sizes=tuple(int(sizes[k]) for k in order),
+        selected=tuple(range(len(chosen))),
+        method=method,
+        num_clusters=num_clusters,
+        top_k=len(chosen),
+    )
+
+
+def build_goal_prototype(
+    embeddings: torch.Tensor,
+    *,
+    method: Method = "topk",
+    num_clusters: int = 8,
+    top_k: int = 3,
+    seed: int = 0,
+    return_all: bool = False,
+    n_init: int | str = 10,
+) -> torch.Tensor:
+    r"""The goal prototype ``z_goal`` of one task from its successful terminal embeddings.
+
+    With ``method="topk"`` (the paper's Stage II): K-Means with ``num_clusters`` clusters on the
+    ``N`` embeddings ``z_i*``, clusters ranked by cardinality, the ``top_k`` biggest kept as
+    ``S_K``, and (equation 5)
+
+    .. math::
+
+        z_{goal} = \frac{\frac{1}{|S_K|}\sum_{k \in S_K} c_k}
+                        {\left\|\frac{1}{|S_K|}\sum_{k \in S_K} c_k\right\|_2}
+
+    where ``c_k`` is the centre (mean) of cluster ``k``. The average is unweighted: a selected
+    cluster counts once whatever its size, and the small clusters outside ``S_K`` (rare or noisy
+    terminal observations) do not count at all.
+
+    The two other rows of Table 4: ``"mean"``, the normalised mean of all embeddings, and
+    ``"random"``, one embedding drawn with ``seed`` (normalised). They ignore ``num_clusters``
+    and ``top_k``.
+
+    Args:
+        embeddings: ``[N, D]`` successful terminal embeddings (typically unit norm).
+
+    Keyword Args:
+        method: ``"topk"``, ``"mean"`` or ``"random"``.
+        num_clusters: ``K`` of K-Means, ``1 <= num_clusters <= N``.
+        top_k: clusters kept, ``1 <= top_k <= num_clusters``.
+        seed: K-Means' ``random_state``; the draw of ``"random"``.
+        return_all: return the selected centres, each L2-normalised, as multiple prototypes
+            ``[top_k, D]`` (biggest cluster first) instead of ``z_goal``; ``"mean"`` and
+            ``"random"`` return their prototype as one row, ``[1, D]``.
+        n_init: K-Means restarts (scikit-learn's ``n_init``; the best inertia is kept).
+
+    Returns:
+        ``[D]`` (``[top_k, D]`` with ``return_all``), unit norm, dtype and device of the input.
+
+    Raises:
+        ValueError: an unknown method; empty, non-2-D or non-finite embeddings;
+            ``num_clusters`` > N ("K larger than the number of embeddings"); ``top_k`` outside
+            ``[1, num_clusters]``; embeddings whose mean is zero.
+
+    Examples:
+        Three tight clusters of sizes 5, 3 and 1 near three axes:
+
+        >>> import torch
+        >>> from torch.nn.functional import normalize
+        >>> z = normalize(torch.eye(3)[[0] * 5 + [1] * 3 + [2]] + 0.01, dim=-1)
+        >>> build_goal_prototype(z, num_clusters=3, top_k=2)  # the two biggest, averaged
+        tensor([0.7070, 0.7070, 0.0139])
+        >>> build_goal_prototype(z, num_clusters=3, top_k=2, return_all=True)
+        tensor([[0.9999, 0.0099, 0.0099],
+                [0.0099, 0.9999, 0.0099]])
+        >>> build_goal_prototype(z, method="mean")
+        tensor([0.8408, 0.5105, 0.1801])
+        >>> build_goal_prototype(z, num_clusters=10)
+        Traceback (most recent call last):
+        ...
+        ValueError: num_clusters K=10 is larger than the number of embeddings N=9; choose num_clusters <= 9.
+    """
+    fit = fit_goal_prototype(
+        embeddings, method=method, num_clusters=num_clusters, top_k=top_k, seed=seed, n_init=n_init
+    )
+    return fit.centres if return_all else fit.prototype
+
+
+# --------------------------------------------------------------------------------------------
+# Terminal embeddings of demo datasets
+# --------------------------------------------------------------------------------------------
+
+
+def _encoder_device(encoder: nn.Module) -> tuple[torch.device, torch.dtype]:
+    param = next(iter(encoder.parameters()), None)
+    if param is None:
+        return torch.device("cpu"), torch.get_default_dtype()
+    return param.device, param.dtype
+
+
+def _is_frames(data: Any) -> bool:
+    return isinstance(data, TensorDictBase) and "is_terminal" in data.keys()
+
+
+def terminal_embeddings(
+    encoder: nn.Module,
+    dataset_or_frames: DemoDataset | TensorDictBase | Sequence[DemoDataset | TensorDictBase],
+    *,
+    obs_key: NestedKey = "point_cloud",
+    window: int = DEFAULT_TERMINAL_WINDOW,
+    num_points: int | None = None,
+    batch_size: int = 256,
+) -> torch.Tensor:
+    """Embeds the successful terminal-window observations ``{z_i*}`` with a frozen encoder.
+
+    The frames are those of :func:`~torchrl_core.data.build_outcome_frames` with
+    ``is_terminal == 1`` (the last ``window`` observations of each successful demo, the final
+    ``("next", obs_key)`` included); failed demos contribute nothing. Stage II uses the
+    action-free datasets (:meth:`GoalPrototypeBank.build` selects them); this function embeds
+    whatever it is given. The encoder runs in eval mode, without gradients, on its own device
+    (its training mode is restored afterwards).
+
+    Args:
+        encoder: the Stage-I outcome encoder ``f_phi``.
+        dataset_or_frames: a :class:`~torchrl_core.data.DemoDataset` (or its ``data``), a list of
+            them, or already-built outcome frames (a TensorDict with ``"is_terminal"``).
+
+    Keyword Args:
+        obs_key: the observation the encoder reads.
+        window: ``w``, the terminal window (ignored for frames).
+        num_points: keep the first ``num_points`` points of each cloud (ignored for frames).
+        batch_size: frames per encoder call.
+
+    Returns:
+        ``[N, D]`` float embeddings on the CPU, in frame order (episode by episode).
+
+    Raises:
+        ValueError: no successful terminal frame in the input.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_core.modules import encoder_preset
+        >>> f_phi = encoder_preset("state", in_dim=4).build_encoder()
+        >>> frames = TensorDict(
+        ...     {"state": torch.randn(6, 4), "is_terminal": torch.tensor([[0.0], [1.0]] * 3)},
+        ...     batch_size=[6],
+        ... )
+        >>> terminal_embeddings(f_phi, frames, obs_key="state").shape
+        torch.Size([3, 64])
+    """
+    if _is_frames(dataset_or_frames):
+        frames = dataset_or_frames
+    else:
+        datasets = (
+            [dataset_or_frames]
+            if isinstance(dataset_or_frames, (DemoDataset, TensorDictBase))
+            else list(dataset_or_frames)
+        )
+        frames = build_outcome_frames(datasets, obs_key, window=window, num_points=num_points)
+    terminal = frames.get("is_terminal").reshape(frames.shape[0], -1)[:, 0] > 0.5
+    if not bool(terminal.any()):
+        raise ValueError(
+            "no successful terminal observation in the given data (only failed demos, or no "
+            "episode); Stage II needs successful action-free demos."
+        )
+    device, dtype = _encoder_device(encoder)
+    obs = frames.get(obs_key)[terminal].to(device=device, dtype=dtype)
+    was_training = encoder.training
+    encoder.eval()
+    try:
+        z = embed_frames(encoder, obs, batch_size=batch_size)
+    finally:
+        encoder.train(was_training)
+    return z.detach().float().cpu()
+
+
+# --------------------------------------------------------------------------------------------
+# The bank
+# --------------------------------------------------------------------------------------------
+
+
+def _collect_datasets(
+    datasets: str | os.PathLike | DemoDataset | Iterable[str | os.PathLike | DemoDataset],
+    kind: str,
+) -> list[DemoDataset]:
+    """The datasets of ``kind`` among folders, roots and :class:`DemoDataset` s (others skipped)."""
+    items = [datasets] if isinstance(datasets, (str, os.PathLike, DemoDataset)) else list(datasets)
+    found: dict[Path, DemoDataset | Path] = {}
+    for item in items:
+        if isinstance(item, DemoDataset):
+            found.setdefault(item.root.resolve(), item)
+            continue
+        path = Path(item)
+        if (path / "metadata.json").is_file():
+            read_metadata(path)  # a clear error for a folder of another format
+            paths = [path]
+        elif path.exists():
+            paths = find_demo_datasets(path)
+        else:
+            raise FileNotFoundError(f"no dataset folder or root at {str(path)!r}.")
+        for p in paths:
+            found.setdefault(p.resolve(), p)
+    chosen = []
+    for item in found.values():
+        item_kind = item.kind if isinstance(item, DemoDataset) else read_metadata(item)["kind"]
+        if item_kind != kind:
+            torchrl_logger.debug(f"Stage II skips {item} (kind {item_kind!r})")
+            continue
+        chosen.append(item if isinstance(item, DemoDataset) else DemoDataset(item))
+    return chosen
+
+
+def _plain(value: Any) -> Any:
+    """Converts metadata to types that ``torch.load(weights_only=True)`` reads."""
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, os.PathLike):
+        return str(value)
+    if value is None or isinstance(value, (str, int, float, bool, torch.Tensor)):
+        return value
+    raise TypeError(f"metadata value {value!r} ({type(value).__name__}) is not a plain type.")
+
+
+class GoalPrototypeBank:
+    """Goal prototypes ``z_goal`` of several tasks, with how they were made.
+
+    Maps canonical task names (``"drawer-open-v3"``; any spelling that
+    :func:`~torchrl_core.envs.resolve_task_name` accepts is looked up) to a ``[D]`` unit-norm
+    prototype, and optionally to the ``[k, D]`` multiple prototypes (the selected cluster
+    centres). :meth:`build` makes one from a frozen encoder and action-free datasets,
+    :meth:`save` / :meth:`load` keep it in one torch file together with the encoder's fingerprint,
+    so that Stage III never pairs prototypes with another encoder.
+
+    Args:
+        prototypes: task -> ``[D]`` tensor.
+        centres: task -> ``[k, D]`` tensor (optional, per task).
+        metadata: construction settings (see :meth:`build`): ``encoder_fingerprint``,
+            ``encoder_path``, ``method``, ``num_clusters``, ``top_k``, ``obs_key``, ``window``,
+            ``num_points``, ``seed``, ``created``, and per task ``tasks[task]`` with
+            ``num_embeddings``, the effective ``num_clusters`` / ``top_k``, ``cluster_sizes``
+            and ``datasets``. ``dim`` is set from the tensors.
+
+    Examples:
+        >>> import torch
+        >>> bank = GoalPrototypeBank(
+        ...     {"reach": torch.tensor([1.0, 0.0]), "drawer-open-v3": torch.tensor([0.0, 1.0])}
+        ... )
+        >>> bank.tasks, bank.dim
+        (('drawer-open-v3', 'reach-v3'), 2)
+        >>> bank["reach"]
+        tensor([1., 0.])
+        >>> bank.as_tensor(["reach-v3", "drawer-open"])
+        tensor([[1., 0.],
+                [0., 1.]])
+        >>> sorted(bank.by_task_id())  # torchrl_core.envs.task_id of each task
+        [18, 40]
+        >>> bank.prototype("reach", multi=True).shape
+        torch.Size([1, 2])
+    """
+
+    def __init__(
+        self,
+        prototypes: Mapping[str, torch.Tensor],
+        *,
+        centres: Mapping[str, torch.Tensor] | None = None,
+        metadata: Mapping[str, Any] | None = None,
+    ) -> None:
+        if not prototypes:
+            raise ValueError("a GoalPrototypeBank needs at least one task.")
+        protos: dict[str, torch.Tensor] = {}
+        for task, proto in prototypes.items():
+            name = resolve_task_name(task)
+            if name in protos:
+                raise ValueError(f"task {name!r} is given twice (as {task!r}).")
+            if not isinstance(proto, torch.Tensor) or proto.ndim != 1 or proto.numel() == 0:
+                raise ValueError(
+                    f"the prototype of {name!r} must be a non-empty 1-D [D] tensor, got "
+                    f"{getattr(proto, 'shape', type(proto).__name__)}."
+                )
+            if not bool(torch.isfinite(proto).all()):
+                raise ValueError(f"the prototype of {name!r} holds non-finite values.")
+            protos[name] = proto.detach()
+        dims = {p.shape[0] for p in protos.values()}
+        if len(dims) != 1:
+            raise ValueError(
+                f"prototypes have different sizes: { {t: p.shape[0] for t, p in protos.items()} }."
+            )
+        self._dim = dims.pop()
+        self._prototypes = dict(sorted(protos.items()))
+        self._centres: dict[str, torch.Tensor] = {}
+        for task, c in (centres or {}).items():
+            name = resolve_task_name(task)
+            if name not in self._prototypes:
+                raise ValueError(f"centres given for {name!r}, which has no prototype.")
+            if c.ndim != 2 or c.shape[1] != self._dim or c.shape[0] == 0:
+                raise ValueError(
+                    f"the centres of {name!r} must be [k, {self._dim}], got {tuple(c.shape)}."
+                )
+            self._centres[name] = c.detach()
+        self.metadata: dict[str, Any] = dict(metadata or {})
+        self.metadata["dim"] = self._dim
+
+    # -- lookup -------------------------------------------------------------------------------
+
+    def _key(self, task: str) -> str:
+        try:
+            name = resolve_task_name(task)
+        except (ValueError, TypeError, AttributeError):
+            name = None
+        if name not in self._prototypes:
+            raise KeyError(
+                f"no goal prototype for task {task!r}; this bank holds: {', '.join(self.tasks)}."
+            )
+        return name
+
+    def __getitem__(self, task: str) -> torch.Tensor:
+        return self._prototypes[self._key(task)]
+
+    def __contains__(self, task: object) -> bool:
+        try:
+            self._key(task)  # type: ignore[arg-type]
+        except KeyError:
+            return False
+        return True
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._prototypes)
+
+    def __len__(self) -> int:
+        return len(self._prototypes)
+
+    def __repr__(self) -> str:
+        fp = self.metadata.get("encoder_fingerprint")
+        return (
+            f"{type(self).__name__}(tasks={list(self.tasks)}, dim={self._dim}, "
+            f"method={self.metadata.get('method')!r}, encoder_fingerprint={fp!r})"
+        )
+
+    @property
+    def tasks(self) -> tuple[str, ...]:
+        """Canonical task names, sorted."""
+        return tuple(self._prototypes)
+
+    @property
+    def dim(self) -> int:
+        """``D``, the size of each prototype."""
+        return self._dim
+
+    @property
+    def encoder_fingerprint(self) -> str | None:
+        """Fingerprint of the encoder the prototypes were built with (``None`` if unknown)."""
+        return self.metadata.get("encoder_fingerprint")
+
+    def prototype(self, task: str, multi: bool = False) -> torch.Tensor:
+        """``z_goal`` of ``task``, ``[D]``; with ``multi``, its multiple prototypes ``[k, D]``.
+
+        A task stored without centres (method ``"mean"`` / ``"random"``) gives ``[1, D]``.
+        """
+        name = self._key(task)
+        if not multi:
+            return self._prototypes[name]
+        return self._centres.get(name, self._prototypes[name][None])
+
+    def as_tensor(self, tasks: Sequence[str] | None = None) -> torch.Tensor:
+        """The prototypes of ``tasks`` (default: :attr:`tasks`) stacked, ``[len(tasks), D]``."""
+        tasks = self.tasks if tasks is None else tasks
+        if isinstance(tasks, str):
+            raise TypeError("as_tensor takes a sequence of task names, not one name.")
+        return torch.stack([self[t] for t in tasks]) if tasks else torch.empty(0, self._dim)
+
+    def by_task_id(self) -> dict[int, torch.Tensor]:
+        """``{torchrl_core.envs.task_id(task): prototype}`` (the datasets' ``"task_id"``)."""
+        return {task_id(t): p for t, p in self._prototypes.items()}
+
+    def to(self, device: torch.device | str) -> GoalPrototypeBank:
+        """A copy with every tensor on ``device`` (same metadata)."""
+        return GoalPrototypeBank(
+            {t: p.to(device) for t, p in self._prototypes.items()},
+            centres={t: c.to(device) for t, c in self._centres.items()},
+            metadata=self.metadata,
+        )
+
+    def check_encoder(self, encoder: nn.Module, *, where: str = "this bank") -> None:
+        """Raises a :class:`ValueError` unless ``encoder`` is the one the bank was built with."""
+        stored = self.encoder_fingerprint
+        actual = encoder_fingerprint(encoder)
+        if stored is None:
+            raise ValueError(f"{where} records no encoder fingerprint; cannot check the encoder.")
+        if stored != actual:
+            raise ValueError(
+                f"{where} was built with another encoder (fingerprint {stored!r}, this encoder "
+                f"has {actual!r}); rebuild the prototypes with `torchrl-core build-prototypes`."
+            )
+
+    # -- files --------------------------------------------------------------------------------
+
+    def save(self, path: str | os.PathLike, *, overwrite: bool = False) -> Path:
+        """Writes the bank to one torch file, atomically (temporary file + :func:`os.replace`).
+
+        The file holds ``{"format": "torchrl_core.goal_prototypes", "format_version": 1,
+        "prototypes", "centres", "metadata"}`` and loads with ``torch.load(weights_only=True)``.
+
+        Raises:
+            FileExistsError: ``path`` exists and ``overwrite`` is false, or it holds something
+                other than a prototype bank (never replaced).
+        """
+        path = Path(path)
+        if path.exists():
+            if not overwrite:
+                raise FileExistsError(
+                    f"{path} already exists; pass overwrite=True (CLI: --overwrite) to replace it."
+                )
+            try:
+                _read_bank_file(path)
+            except ValueError as err:
+                raise FileExistsError(
+                    f"{path} exists and is not a goal-prototype bank; refusing to replace it "
+                    "even with overwrite. Choose another output path."
+                ) from err
+        payload = {
+            "format": PROTOTYPE_FORMAT,
+            "format_version": PROTOTYPE_FORMAT_VERSION,
+            "prototypes": {t: p.detach().cpu().clone() for t, p in self._prototypes.items()},
+            "centres": {t: c.detach().cpu().clone() for t, c in self._centres.items()},
+            "metadata": _plain(self.metadata),
+        }
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                torch.save(payload, f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        torchrl_logger.info(f"Wrote the goal prototypes of {len(self)} task(s) to {path}")
+        return path
+
+    @classmethod
+    def load(
+        cls,
+        path: str | os.PathLike,
+        *,
+        encoder: nn.Module | None = None,
+        map_location: Any = "cpu",
+    ) -> GoalPrototypeBank:
+        """Reads a bank written by :meth:`save`.
+
+        Args:
+            path: the file.
+            encoder: if given, the bank is refused unless it was built with this encoder (same
+                :func:`~torchrl_core.modules.encoder_fingerprint`).
+            map_location: as in :func:`torch.load`.
+
+        Raises:
+            FileNotFoundError: no file at ``path``.
+            ValueError: not a torch file, not a prototype bank, another ``format_version``, or
+                built with another encoder.
+        """
+        path = Path(path)
+        payload = _read_bank_file(path, map_location)
+        bank = cls(
+            payload["prototypes"],
+            centres=payload.get("centres") or {},
+            metadata=payload.get("metadata") or {},
+        )
+        if encoder is not None:
+            bank.check_encoder(encoder, where=repr(str(path)))
+        return bank
+
+    # -- construction -------------------------------------------------------------------------
+
+    @classmethod
+    def build(
+        cls,
+        encoder: nn.Module,
+        datasets: str | os.PathLike | DemoDataset | Iterable[str | os.PathLike | DemoDataset],
+        *,
+        obs_key: NestedKey = "point_cloud",
+        method: Method = "topk",
+        num_clusters: int = 8,
+        top_k: int = 3,
+        window: int = DEFAULT_TERMINAL_WINDOW,
+        seed: int = 0,
+        encoder_path: str | os.PathLike | None = None,
+        num_points: int | None = None,
+        tasks: Sequence[str] | None = None,
+        n_init: int | str = 10,
+    ) -> GoalPrototypeBank:
+        """Stage II: one goal prototype per task from its successful action-free demos.
+
+        The action-free datasets among ``datasets`` (robot and failed ones are skipped) are
+        grouped by task; each task's successful terminal windows are embedded with the frozen
+        ``encoder`` (:func:`terminal_embeddings`) and reduced with :func:`fit_goal_prototype`.
+        A task with fewer terminal embeddings ``N`` than ``num_clusters`` is clustered with
+        ``num_clusters = N`` (and ``top_k`` clamped to it), with a logged warning; the effective
+        values are in ``metadata["tasks"][task]``.
+
+        Args:
+            encoder: the frozen Stage-I encoder ``f_phi``.
+            datasets: dataset folders, roots searched for them, or :class:`DemoDataset` s.
+
+        Keyword Args:
+            obs_key, window, num_points: as in :func:`terminal_embeddings` (use the encoder's
+                Stage-I settings).
+            method, num_clusters, top_k, seed, n_init: as in :func:`build_goal_prototype`.
+            encoder_path: the encoder's checkpoint, recorded in the metadata.
+            tasks: only these tasks (default: every task with an action-free dataset).
+
+        Raises:
+            ValueError: an unknown method or bad settings, no action-free dataset (for a
+                requested task), or a task without a successful terminal observation.
+        """
+        if method not in PROTOTYPE_METHODS:
+            raise ValueError(f"unknown method {method!r}; accepted values: {PROTOTYPE_METHODS}.")
+        _check_int("num_clusters", num_clusters)
+        _check_int("top_k", top_k)
+        _check_int("window", window)
+        _check_int("seed", seed, minimum=0)
+        if method == "topk" and top_k > num_clusters:
+            raise ValueError(
+                f"top_k={top_k} is larger than num_clusters={num_clusters}; choose top_k in "
+                f"[1, {num_clusters}]."
+            )
+        wanted = None if tasks is None else list(dict.fromkeys(map(resolve_task_name, tasks)))
+        groups: dict[str, list[DemoDataset]] = {}
+        for ds in _collect_datasets(datasets, "action_free"):
+            name = resolve_task_name(ds.task)
+            if wanted is None or name in wanted:
+                groups.setdefault(name, []).append(ds)
+        missing = [t for t in (wanted or []) if t not in groups]
+        if missing or not groups:
+            raise ValueError(
+                f"no action-free dataset for task(s) {missing or 'any'} in {datasets!r}; "
+                "generate some with `torchrl-core generate --action-free-demos N`."
+            )
+        prototypes, centres, per_task = {}, {}, {}
+        for name in sorted(groups):
+            try:
+                z = terminal_embeddings(
+                    encoder, groups[name], obs_key=obs_key, window=window, num_points=num_points
+                )
+            except KeyError as err:  # a missing obs_key: a bad setting, not a lookup bug
+                raise ValueError(f"{name}: {err.args[0]}") from err
+            n = z.shape[0]
+            k, top = num_clusters, top_k
+            if method == "topk" and n < num_clusters:
+                k, top = n, min(top_k, n)
+                torchrl_logger.warning(
+                    f"{name}: only {n} terminal embeddings for num_clusters={num_clusters}; "
+                    f"clustering with num_clusters={k}, top_k={top}."
+                )
+            fit = fit_goal_prototype(
+                z, method=method, num_clusters=k, top_k=top, seed=seed, n_init=n_init
+            )
+            prototypes[name] = fit.prototype
+            centres[name] = fit.centres
+            per_task[name] = {
+                "num_embeddings": n,
+                "num_clusters": fit.num_clusters,
+                "top_k": fit.top_k,
+                "cluster_sizes": list(fit.cluster_sizes),
+                "selected_sizes": list(fit.selected_sizes),
+                "num_episodes": sum(ds.num_episodes for ds in groups[name]),
+                "datasets": [str(ds.root) for ds in groups[name]],
+            }
+        metadata = {
+            "encoder_fingerprint": encoder_fingerprint(encoder),
+            "encoder_path": None if encoder_path is None else str(encoder_path),
+            "method": method,
+            "num_clusters": num_clusters,
+            "top_k": top_k,
+            "obs_key": obs_key if isinstance(obs_key, str) else list(obs_key),
+            "window": window,
+            "num_points": num_points,
+            "seed": seed,
+            "n_init": n_init,
+            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "tasks": per_task,
+        }
+        return cls(prototypes, centres=centres, metadata=metadata)
+
+
+def _read_bank_file(path: Path, map_location: Any = "cpu") -> dict[str, Any]:
+    if not path.is_file():
+        raise FileNotFoundError(f"no goal-prototype file at {str(path)!r}.")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # garbage raises UnpicklingError, EOFError, RuntimeError...
+        raise ValueError(f"{str(path)!r} is not a readable torch file: {err}") from err
+    found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+    if found != PROTOTYPE_FORMAT:
+        raise ValueError(
+            f"{str(path)!r} is not a goal-prototype bank (format {found!r}, expected "
+            f"{PROTOTYPE_FORMAT!r}); write one with GoalPrototypeBank.save or "
+            "`torchrl-core build-prototypes`."
+        )
+    version = payload.get("format_version")
+    if version != PROTOTYPE_FORMAT_VERSION:
+        raise ValueError(
+            f"{str(path)!r} has format_version {version!r}; this version of torchrl_core reads "
+            f"only version {PROTOTYPE_FORMAT_VERSION}."
+        )
+    if not isinstance(payload.get("prototypes"), dict) or not payload["prototypes"]:
+        raise ValueError(f"{str(path)!r} holds no prototypes.")
+    return payload
