@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import datetime
 import os
-import tempfile
 import warnings
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -35,6 +34,7 @@ from tensordict import NestedKey, TensorDictBase
 from torch import nn
 from torchrl import torchrl_logger
 
+from torchrl_core._io import atomic_torch_save
 from torchrl_core.data.dataset import DemoDataset, find_demo_datasets, read_metadata
 from torchrl_core.data.terminal_sampler import DEFAULT_TERMINAL_WINDOW, build_outcome_frames
 from torchrl_core.envs.tasks import resolve_task_name, task_id
@@ -645,17 +645,7 @@ class GoalPrototypeBank:
             "centres": {t: c.detach().cpu().clone() for t, c in self._centres.items()},
             "metadata": _plain(self.metadata),
         }
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                torch.save(payload, f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        atomic_torch_save(payload, path)
         torchrl_logger.info(f"Wrote the goal prototypes of {len(self)} task(s) to {path}")
         return path
 

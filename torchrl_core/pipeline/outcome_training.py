@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
@@ -26,6 +25,7 @@ from torchrl.data import ReplayBuffer, TensorStorage
 from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
+from torchrl_core._io import atomic_torch_save
 from torchrl_core.data.dataset import DemoDataset, find_demo_datasets, read_metadata
 from torchrl_core.data.terminal_sampler import (
     DEFAULT_TERMINAL_WINDOW,
@@ -194,12 +194,6 @@ def _pos_weight(setting: float | str | None, frames: TensorDictBase) -> float | 
     return (frames.shape[0] - terminal) / max(terminal, 1.0)
 
 
-def _atomic_save(obj: Any, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
 _RESUME_MAY_CHANGE = {"max_steps", "max_minutes", "log_every", "checkpoint_every", "logger"}
 
 
@@ -312,7 +306,7 @@ def train_outcome_encoder(
     )
 
     def save_checkpoint() -> None:
-        _atomic_save(
+        atomic_torch_save(
             {
                 "step": step,
                 "seconds": elapsed,
