@@ -20,7 +20,6 @@ from torchrl.data import (
     Unbounded,
 )
 from torchrl.envs import (
-    Compose,
     ParallelEnv,
     SerialEnv,
     TensorDictPrimer,
@@ -299,7 +298,7 @@ def test_goal_multitask_selection_by_task_id():
     goals = {REACH: _unit(), DRAWER: _unit(), 7: _unit()}
 
     def make(task):
-        return lambda: TransformedEnv(make_metaworld_env(task, obs="state"), _primer(task))
+        return lambda: make_metaworld_env(task, obs="state")  # carries its own task_id
 
     env = TransformedEnv(
         SerialEnv(2, [make("reach"), make("drawer-open")]), GoalPrototypeTransform(goals)
@@ -333,6 +332,7 @@ def test_goal_from_bank_like_object_and_task_names():
 def test_goal_replay_buffer_sample_and_write_time(pc_rollout):
     data = pc_rollout.clone()
     data["task_id"][6:] = DRAWER
+    data["next", "task_id"][6:] = DRAWER  # the env writes task_id at both steps
     goals = {REACH: _unit(), DRAWER: _unit()}
     expected = torch.stack([goals[i] for i in data["task_id"].tolist()])
 
@@ -381,7 +381,7 @@ def test_goal_state_dict_and_device():
 def test_goal_collector():
     goal = _unit()
     collector = Collector(
-        lambda: TransformedEnv(_pc_env(), Compose(_primer("reach"), GoalPrototypeTransform(goal))),
+        lambda: TransformedEnv(_pc_env(), GoalPrototypeTransform(goal)),
         policy=None,
         frames_per_batch=4,
         total_frames=4,
@@ -404,7 +404,7 @@ def test_goal_errors():
     # Inside an env too: the reach env has no prototype in this table.
     env = TransformedEnv(
         make_metaworld_env("reach", obs="state"),
-        Compose(_primer("reach"), GoalPrototypeTransform({DRAWER: _unit()})),
+        GoalPrototypeTransform({DRAWER: _unit()}),
     )
     try:
         with pytest.raises(KeyError, match="no goal vector for task id"):
@@ -528,9 +528,7 @@ def test_text_goal_transform_env(text):
     expected = text([TASK_INSTRUCTIONS["drawer-open-v3"]])[0]
     assert torch.equal(t.goal_for(DRAWER), t.table[t.known_task_ids.index(DRAWER)])
     torch.testing.assert_close(t.goal_for(DRAWER), expected)
-    env = TransformedEnv(
-        make_metaworld_env("drawer-open", obs="state"), Compose(_primer("drawer-open"), t)
-    )
+    env = TransformedEnv(make_metaworld_env("drawer-open", obs="state"), t)
     try:
         check_env_specs(env)
         td = env.rollout(3)

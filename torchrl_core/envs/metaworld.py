@@ -8,8 +8,15 @@ from typing import Any
 import gymnasium
 import numpy as np
 import torch
-from torchrl.data import Categorical, Composite
-from torchrl.envs import GymWrapper, RenameTransform, StepCounter, TransformedEnv
+from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.envs import (
+    Compose,
+    GymWrapper,
+    RenameTransform,
+    StepCounter,
+    TensorDictPrimer,
+    TransformedEnv,
+)
 from torchrl.envs.gym_like import default_info_dict_reader
 
 from torchrl_core.envs.point_cloud import (
@@ -18,7 +25,7 @@ from torchrl_core.envs.point_cloud import (
     DepthCamera,
     check_crop_box,
 )
-from torchrl_core.envs.tasks import resolve_task_name
+from torchrl_core.envs.tasks import resolve_task_name, task_id
 
 __all__ = [
     "MAX_EPISODE_STEPS",
@@ -251,7 +258,7 @@ def make_metaworld_env(
     - ``"pixels"``: ``[image_size, image_size, 3]`` uint8 RGB from the same camera;
     - ``"full_state"``: Meta-World's raw 39-d vector, goal included (what scripted experts read).
 
-    Every step also carries ``"success"`` (bool, true once any step of the episode succeeded) and
+    Every step also carries ``"task_id"`` (int64, the index in :data:`ALL_TASKS`), ``"success"`` (bool, true once any step of the episode succeeded) and
     ``"step_count"``. Initial states are random and reproducible: ``seed`` fixes the sequence of
     episodes, and ``env.reset(seed=s)`` gives the initial state of seed ``s``.
 
@@ -301,7 +308,12 @@ def make_metaworld_env(
             ["success"], spec=Composite(success=Categorical(2, shape=(), dtype=torch.bool))
         )
     )
-    env = TransformedEnv(base, StepCounter())
+    # Every step says which task it is (a constant, shape [] like the datasets' entry), so
+    # multi-task pipelines (goal prototypes, batched envs over several tasks) need no bookkeeping.
+    primer = TensorDictPrimer(
+        task_id=Unbounded((), dtype=torch.int64), default_value=task_id(gym_env.task)
+    )
+    env = TransformedEnv(base, Compose(StepCounter(), primer))
     if "state" in gym_env.obs_modes:
         # GymWrapper renames a "state" entry to "observation" (gym's convention); name it back.
         env.append_transform(RenameTransform(in_keys=["observation"], out_keys=["state"]))

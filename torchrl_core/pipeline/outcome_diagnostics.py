@@ -140,7 +140,9 @@ def plot_outcome_embeddings(z: torch.Tensor, frames: TensorDictBase, path: str |
     terminal = frames["is_terminal"].squeeze(-1).numpy() > 0.5
     failed_terminal = (frames["category"] == 2).numpy()
     fig, ax = plt.subplots(figsize=(6.5, 5))
-    ax.scatter(xy[~success, 0], xy[~success, 1], marker="x", c="0.6", s=14, label="failed demos")
+    ax.scatter(
+        xy[~success, 0], xy[~success, 1], marker="x", c="0.6", s=14, label="failed demos", zorder=3
+    )
     ax.scatter(
         xy[failed_terminal, 0],
         xy[failed_terminal, 1],
