@@ -111,3 +111,42 @@ def test_cli(demo_root, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "terminal_auroc" in out and "encoder" in out
     assert cli_main(argv) == 2 and "--resume" in capsys.readouterr().err
+
+
+def test_stage1_to_transforms_end_to_end(demo_root, tmp_path):
+    """train-encoder -> build-prototypes -> an env that carries z_t and z_goal."""
+    from torchrl.envs import Compose
+    from torchrl.envs.utils import check_env_specs
+
+    from torchrl_core.envs import make_metaworld_env
+    from torchrl_core.prototypes import GoalPrototypeBank
+    from torchrl_core.transforms import GoalPrototypeTransform, OutcomeEmbeddingTransform
+
+    result = train_outcome_encoder(_cfg(demo_root, tmp_path / "run", max_steps=20), progress=False)
+    protos = tmp_path / "protos.pt"
+    argv = [
+        "build-prototypes",
+        "--encoder",
+        str(result.encoder_path),
+        "--data",
+        str(demo_root),
+        "--out",
+        str(protos),
+        "--num-clusters",
+        "3",
+        "--top-k",
+        "2",
+    ]
+    assert cli_main(argv) == 0
+    encoder, _, _ = load_outcome_encoder(result.encoder_path)
+    bank = GoalPrototypeBank.load(protos, encoder=encoder)
+    assert set(bank.tasks) == {"reach-v3", "drawer-open-v3"}
+    env = make_metaworld_env("drawer-open", obs="state")
+    env.append_transform(
+        Compose(OutcomeEmbeddingTransform(encoder, in_keys=["state"]), GoalPrototypeTransform(bank))
+    )
+    check_env_specs(env)
+    td = env.rollout(4)
+    assert torch.equal(td["next", "z_goal"][0], bank["drawer-open"])
+    assert torch.allclose(td["next", "z_t"], encoder(td["next", "state"]), atol=1e-5)
+    env.close()
