@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from torchrl_core.data.chunk_windows import ChunkWindowBuffer
 from torchrl_core.data.dataset import (
     DEMO_KINDS,
     FORMAT_NAME,
@@ -32,6 +33,7 @@ from torchrl_core.data.terminal_sampler import (
 )
 
 __all__ = [
+    "ChunkWindowBuffer",
     "DEFAULT_TERMINAL_WINDOW",
     "NEGATIVE_SOURCES",
     "ContrastiveBatchTransform",
