@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+from torchrl_core._chunk import DiffusionScheduleConfig
+from torchrl_core.modules.chunk_actors import DiffusionChunkActor, MeanFlowChunkActor
 from torchrl_core.modules.encoders import PointNetEncoder, StateEncoder
+from torchrl_core.modules.goal_conditioning import GOAL_VARIANTS, GoalConditioning, GoalVariant
+from torchrl_core.modules.normalization import ObsActionNormalizer, RangeNormalizer
 from torchrl_core.modules.outcome import (
     BACKBONES,
     CHECKPOINT_FORMAT,
@@ -16,6 +20,8 @@ from torchrl_core.modules.outcome import (
     load_outcome_encoder,
     save_outcome_encoder,
 )
+from torchrl_core.modules.policy_encoder import ChunkObservationEncoder
+from torchrl_core.modules.unet1d import UNET_PRESETS, ConditionalUnet1D, SinusoidalTimeEmbedding
 
 __all__ = [
     "BACKBONES",
@@ -31,4 +37,16 @@ __all__ = [
     "encoder_preset",
     "load_outcome_encoder",
     "save_outcome_encoder",
+    "GOAL_VARIANTS",
+    "UNET_PRESETS",
+    "ChunkObservationEncoder",
+    "ConditionalUnet1D",
+    "GoalConditioning",
+    "GoalVariant",
+    "ObsActionNormalizer",
+    "RangeNormalizer",
+    "SinusoidalTimeEmbedding",
+    "DiffusionChunkActor",
+    "DiffusionScheduleConfig",
+    "MeanFlowChunkActor",
 ]

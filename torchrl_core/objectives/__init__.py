@@ -12,6 +12,8 @@ Each is a :class:`~torchrl.objectives.LossModule` returning ``loss_*`` entries, 
 
 from __future__ import annotations
 
+from torchrl_core.objectives.diffusion_chunk import DiffusionChunkLoss
+from torchrl_core.objectives.meanflow import MeanFlowLoss
 from torchrl_core.objectives.outcome_representation import OutcomeRepresentationLoss
 from torchrl_core.objectives.terminal_classification import TerminalClassificationLoss
 from torchrl_core.objectives.terminal_nce import TerminalNCELoss
@@ -22,4 +24,6 @@ __all__ = [
     "TerminalClassificationLoss",
     "TerminalNCELoss",
     "TimeToGoalLoss",
+    "DiffusionChunkLoss",
+    "MeanFlowLoss",
 ]
