@@ -1,0 +1,142 @@
+"""Stage-III policy cost: per-chunk inference latency and training speed, DP3-style vs MP1-style.
+
+Both backbones use the same network (``ConditionalUnet1D``, ``cpu`` preset 64-128-256, on the same
+DP3-style observation encoder: PointNet over 512 points + agent_pos MLP, 2 observation steps);
+they differ only in how they sample (10 DDIM steps vs one MeanFlow step) and train. "CORE" adds
+the outcome encoder's ``z_t`` of the current cloud (``cpu`` preset) and the fixed ``z_goal`` to
+the condition; "none" is the backbone alone. Everything in one run, side by side.
+
+    python benchmarks/bench_policies.py            # ~2 minutes
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+from datetime import date
+
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_core.modules import (
+    ChunkObservationEncoder,
+    ConditionalUnet1D,
+    DiffusionChunkActor,
+    GoalConditioning,
+    MeanFlowChunkActor,
+    encoder_preset,
+)
+from torchrl_core.objectives import DiffusionChunkLoss, MeanFlowLoss
+
+H, A, TO, N_POINTS, D = 16, 4, 2, 512, 64
+
+
+def build(backbone: str, variant: str):
+    obs_encoder = ChunkObservationEncoder(
+        point_cloud_key="point_cloud", agent_pos_key="agent_pos", n_obs_steps=TO
+    )
+    goal = GoalConditioning(obs_encoder.out_dim, D, variant=variant)
+    net = ConditionalUnet1D(A, goal.out_dim, num_time_inputs=1 if backbone == "dp3" else 2)
+    if backbone == "dp3":
+        loss = DiffusionChunkLoss(net, H, A)
+        actor = DiffusionChunkActor.from_loss(loss)
+    else:
+        loss = MeanFlowLoss(net, H, A)
+        actor = MeanFlowChunkActor.from_loss(loss)
+    outcome = encoder_preset("cpu").build_encoder().eval() if variant != "none" else None
+    return obs_encoder, goal, actor, loss, outcome
+
+
+def fake_obs(batch: int) -> dict[str, torch.Tensor]:
+    return {
+        "point_cloud": torch.randn(batch, TO, N_POINTS, 3),
+        "agent_pos": torch.randn(batch, TO, 9),
+    }
+
+
+@torch.no_grad()
+def chunk_latency(backbone: str, variant: str, repeats: int) -> float:
+    obs_encoder, goal, actor, _, outcome = build(backbone, variant)
+    obs_encoder.eval()
+    z_goal = torch.nn.functional.normalize(torch.randn(1, D), dim=-1)
+
+    def one_chunk():
+        obs = fake_obs(1)
+        z_t = outcome(obs["point_cloud"][:, -1]) if outcome is not None else None
+        cond = goal(obs_encoder(obs), z_t, z_goal if outcome is not None else None)
+        return actor(TensorDict({"condition": cond}, batch_size=[1]))["action_chunk"]
+
+    with set_exploration_type(ExplorationType.RANDOM):
+        for _ in range(3):
+            one_chunk()
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            one_chunk()
+            times.append(time.perf_counter() - start)
+    return sorted(times)[len(times) // 2] * 1e3
+
+
+def train_rate(backbone: str, variant: str, batch: int, steps: int) -> float:
+    obs_encoder, goal, _, loss, outcome = build(backbone, variant)
+    params = list(obs_encoder.parameters()) + list(goal.parameters()) + list(loss.parameters())
+    opt = torch.optim.AdamW(params, lr=1e-4)
+    obs = fake_obs(batch)
+    z = torch.nn.functional.normalize(torch.randn(batch, D), dim=-1)
+    chunk = torch.rand(batch, H, A) * 2 - 1
+
+    def one_step():
+        cond = goal(
+            obs_encoder(obs), z if outcome is not None else None, z if outcome is not None else None
+        )
+        out = loss(TensorDict({"condition": cond, "action_chunk": chunk}, batch_size=[batch]))
+        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+
+    one_step()
+    start = time.perf_counter()
+    for _ in range(steps):
+        one_step()
+    return steps / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--repeats", type=int, default=100)
+    parser.add_argument("--batch", type=int, default=32)
+    parser.add_argument("--train-steps", type=int, default=5)
+    args = parser.parse_args()
+    torch.manual_seed(0)
+    torch.set_num_threads(2)
+    print(
+        f"# {date.today()}  {platform.machine()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}"
+    )
+    print(f"# H={H}, A={A}, n_obs_steps={TO}, {N_POINTS} points; UNet cpu preset (64-128-256)")
+    lat = {
+        (b, v): chunk_latency(b, v, args.repeats) for b in ("dp3", "mp1") for v in ("none", "core")
+    }
+    print("\nPer-chunk inference latency, batch 1 (median ms)")
+    print(f"{'backbone':<26}{'none':>10}{'CORE':>10}{'CORE adds':>12}")
+    for b, name in (("dp3", "DP3-style, 10 DDIM steps"), ("mp1", "MP1-style, 1 MeanFlow step")):
+        none, core = lat[(b, "none")], lat[(b, "core")]
+        print(f"{name:<26}{none:>10.2f}{core:>10.2f}{(core / none - 1) * 100:>11.1f}%")
+    print(
+        f"MP1 / DP3 latency: {lat[('mp1', 'none')] / lat[('dp3', 'none')]:.3f} (none), "
+        f"{lat[('mp1', 'core')] / lat[('dp3', 'core')]:.3f} (CORE)"
+    )
+    print(
+        f"\nTraining iterations/s (batch {args.batch}, {N_POINTS} points, {args.train_steps} steps)"
+    )
+    for b in ("dp3", "mp1"):
+        rates = {v: train_rate(b, v, args.batch, args.train_steps) for v in ("none", "core")}
+        print(f"  {b}: none {rates['none']:.2f} it/s, CORE {rates['core']:.2f} it/s")
+
+
+if __name__ == "__main__":
+    main()
