@@ -1,9 +1,10 @@
-"""Stage-I modules: observation backbones, the outcome encoder ``f_phi`` and its auxiliary heads."""
+"""Networks: Stage-I backbones, the outcome encoder ``f_phi`` and its heads; Stage-III policy parts."""
 
 from __future__ import annotations
 
 from torchrl_core._chunk import DiffusionScheduleConfig
 from torchrl_core.modules.chunk_actors import DiffusionChunkActor, MeanFlowChunkActor
+from torchrl_core.modules.chunk_policy import GoalConditionedChunkPolicy
 from torchrl_core.modules.encoders import PointNetEncoder, StateEncoder
 from torchrl_core.modules.goal_conditioning import GOAL_VARIANTS, GoalConditioning, GoalVariant
 from torchrl_core.modules.normalization import ObsActionNormalizer, RangeNormalizer
@@ -24,6 +25,7 @@ from torchrl_core.modules.policy_encoder import ChunkObservationEncoder
 from torchrl_core.modules.unet1d import UNET_PRESETS, ConditionalUnet1D, SinusoidalTimeEmbedding
 
 __all__ = [
+    "GoalConditionedChunkPolicy",
     "BACKBONES",
     "CHECKPOINT_FORMAT",
     "CHECKPOINT_FORMAT_VERSION",
