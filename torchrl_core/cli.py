@@ -396,12 +396,11 @@ def _add_info(sub: argparse._SubParsersAction) -> None:
 def _cmd_info(args: argparse.Namespace) -> int:
     from torchrl_core.data import DatasetFormatError, find_demo_datasets, read_metadata
 
-    try:
-        paths = [args.path] if read_metadata(args.path) else []
-    except DatasetFormatError:
-        paths = find_demo_datasets(args.path)
-        if not paths:
-            raise
+    # A dataset folder, or a root holding several; with neither, read_metadata says why.
+    paths = find_demo_datasets(args.path)
+    if not paths:
+        read_metadata(args.path)
+        raise DatasetFormatError(f"{args.path} holds no torchrl_core demo dataset.")
     for path in paths:
         meta = read_metadata(path)
         if args.json:

@@ -250,8 +250,5 @@ class DemoDataset(BaseDatasetExperienceReplay):
 def _episode_bounds(episode_ids: torch.Tensor) -> tuple[list[int], list[int]]:
     """Start index and length of each run of equal ids in a 1-d tensor."""
     _, counts = torch.unique_consecutive(episode_ids, return_counts=True)
-    lengths = counts.tolist()
-    starts = [0]
-    for n in lengths[:-1]:
-        starts.append(starts[-1] + n)
-    return starts, lengths
+    starts = torch.cumsum(counts, 0) - counts
+    return starts.tolist(), counts.tolist()

@@ -17,6 +17,7 @@ from typing import Any
 import torch
 from tensordict import NestedKey, TensorDictBase
 from torch import nn
+from torchrl.data import TensorStorage
 
 from torchrl_core.data.terminal_sampler import (
     ContrastiveBatchTransform,
@@ -40,12 +41,10 @@ def _retrieval_accuracy(
     frames: TensorDictBase,
     obs_key: NestedKey,
     num_negatives: int,
-    temperature: float,
     seed: int,
     num_queries: int = 512,
 ) -> float | None:
-    from torchrl.data import TensorStorage
-
+    # Retrieval compares similarities, so the loss temperature plays no part here.
     m = num_negatives
     while m >= 1:
         try:
@@ -79,7 +78,6 @@ def evaluate_outcome_encoder(
     *,
     obs_key: NestedKey = "point_cloud",
     num_negatives: int = 16,
-    temperature: float = 0.1,
     seed: int = 0,
     plot_path: str | Path | None = None,
 ) -> dict[str, Any]:
@@ -111,7 +109,7 @@ def evaluate_outcome_encoder(
         labels = frames["is_terminal"].squeeze(-1) > 0.5
         result = {
             "terminal_retrieval_top1": _retrieval_accuracy(
-                encoder, frames, obs_key, num_negatives, temperature, seed
+                encoder, frames, obs_key, num_negatives, seed
             ),
             "ttg_mae": mae,
             "terminal_auroc": _auroc(logit, labels),

@@ -171,9 +171,7 @@ def _find_stage1_datasets(cfg: OutcomeTrainingConfig) -> list[DemoDataset]:
     return chosen
 
 
-def _split_frames(
-    frames: TensorDictBase, fraction: float, seed: int
-) -> tuple[TensorDictBase, TensorDictBase]:
+def _split_frames(frames: TensorDictBase, fraction: float) -> tuple[TensorDictBase, TensorDictBase]:
     """Holds out the last ``fraction`` of the demos of each (task, success) group, by episode."""
     uid, task, success = frames["episode_uid"], frames["task_id"], frames["episode_success"]
     held = torch.zeros_like(uid, dtype=torch.bool)
@@ -250,7 +248,7 @@ def train_outcome_encoder(
     frames = build_outcome_frames(
         datasets, cfg.obs_key, window=cfg.window, num_points=cfg.num_points
     )
-    train_frames, eval_frames = _split_frames(frames, cfg.eval_fraction, cfg.seed)
+    train_frames, eval_frames = _split_frames(frames, cfg.eval_fraction)
     sampler = TerminalContrastiveSampler(
         train_frames,
         num_negatives=cfg.num_negatives,
@@ -360,7 +358,6 @@ def train_outcome_encoder(
         eval_frames,
         obs_key=cfg.obs_key,
         num_negatives=cfg.num_negatives,
-        temperature=cfg.temperature,
         seed=cfg.seed,
         plot_path=out / "embeddings.png",
     )
