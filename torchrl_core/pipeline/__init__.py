@@ -23,3 +23,32 @@ __all__ = [
     "plot_outcome_embeddings",
     "train_outcome_encoder",
 ]
+
+# Evaluation protocols (DP3/MP1 top-k and final checkpoint), paper-style tables and reports.
+from torchrl_core.pipeline.results import (  # noqa: E402
+    DIFFICULTY_GROUPS,
+    PROTOCOLS,
+    CellResult,
+    markdown_tables,
+    mean_std,
+    plot_training_curves,
+    read_results,
+    summarise,
+    top_k_mean,
+    wilson_interval,
+    write_report,
+)
+
+__all__ += [
+    "DIFFICULTY_GROUPS",
+    "PROTOCOLS",
+    "CellResult",
+    "markdown_tables",
+    "mean_std",
+    "plot_training_curves",
+    "read_results",
+    "summarise",
+    "top_k_mean",
+    "wilson_interval",
+    "write_report",
+]
