@@ -19,6 +19,9 @@ Subcommands:
              Stage I: train the outcome encoder on action-free (and failed) demos
   build-prototypes
              Stage II: build each task's goal prototype from its action-free demos
+  train-policy
+             Stage III: train a DP3- or MP1-style chunk policy (plain, +TEXT, +CORE, ablations)
+  evaluate   success rate of a trained policy on evaluation seeds disjoint from every demo
   info       describe a demonstration dataset (or every dataset under a folder)
   tasks      list the 50 Meta-World v3 tasks, their difficulty group and instruction
 
@@ -382,6 +385,165 @@ def _cmd_build_prototypes(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_train_policy(sub: argparse._SubParsersAction) -> None:
+    from torchrl_core.pipeline import BACKBONE_NAMES, GOAL_METHODS, OBSERVATIONS, POLICY_PRESETS
+    from torchrl_core.pipeline.policy_training import PolicyTrainingConfig
+
+    d = PolicyTrainingConfig.__dataclass_fields__
+    p = sub.add_parser(
+        "train-policy",
+        help="Stage III: train a goal-conditioned chunk policy",
+        description=(
+            "Train a DP3-style (diffusion, 10 DDIM steps) or MP1-style (MeanFlow, 1 step) "
+            "action-chunk policy on robot demos, conditioned on nothing (--goal none), a text "
+            "embedding (text), CORE's [z_t; z_goal] (core) or an ablation. Several --tasks train "
+            "one multi-task policy. Writes OUT/policy.pt (self-contained), OUT/checkpoint.pt "
+            "(resumable with --resume), OUT/evaluations.json and TorchRL logs."
+        ),
+    )
+    p.add_argument("--data", nargs="+", default=["data/demos"], help="dataset folders or roots")
+    p.add_argument("--out", default="runs/policy", help="run folder")
+    p.add_argument("--tasks", nargs="+", default=None, help="tasks (default: every task found)")
+    p.add_argument("--backbone", choices=BACKBONE_NAMES, default="dp3")
+    p.add_argument("--goal", choices=list(GOAL_METHODS), default="none", help="goal method")
+    p.add_argument("--obs", choices=list(OBSERVATIONS), default="point_cloud")
+    p.add_argument("--preset", choices=list(POLICY_PRESETS), default="cpu", help="model sizes")
+    p.add_argument(
+        "--encoder", default=None, help="Stage-I encoder.pt (goals with z_t / prototype)"
+    )
+    p.add_argument("--prototypes", default=None, help="Stage-II prototype bank (prototype goals)")
+    p.add_argument("--num-points", type=int, default=512, help="points per cloud")
+    p.add_argument("--horizon", type=int, default=16, help="H, actions per chunk")
+    p.add_argument("--n-obs-steps", type=int, default=2, help="T_o, observation steps")
+    p.add_argument("--n-action-steps", type=int, default=8, help="actions executed per chunk")
+    p.add_argument("--max-demos", type=int, default=None, help="robot demos per task (first N)")
+    p.add_argument("--epochs", type=int, default=d["epochs"].default)
+    p.add_argument("--minutes", type=float, default=None, help="wall-clock budget (stops earlier)")
+    p.add_argument("--batch-size", type=int, default=d["batch_size"].default)
+    p.add_argument("--lr", type=float, default=d["lr"].default)
+    p.add_argument("--no-ema", action="store_true", help="evaluate and save the raw weights")
+    p.add_argument(
+        "--eval-every", type=int, default=10, help="epochs between evaluations (0: none)"
+    )
+    p.add_argument("--eval-episodes", type=int, default=d["eval_episodes"].default)
+    p.add_argument("--eval-envs", type=int, default=d["eval_envs"].default)
+    p.add_argument("--eval-max-steps", type=int, default=d["eval_max_steps"].default)
+    p.add_argument("--checkpoint-every", type=int, default=d["checkpoint_every"].default)
+    p.add_argument("--logger", default="csv", help="TorchRL logger: csv, tensorboard, wandb, ''")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--overwrite", action="store_true", help="replace the run in --out")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(func=_cmd_train_policy)
+
+
+def _cmd_train_policy(args: argparse.Namespace) -> int:
+    from torchrl_core.pipeline import PolicyConfig
+    from torchrl_core.pipeline.policy_training import PolicyTrainingConfig, train_policy
+
+    policy = PolicyConfig(
+        backbone=args.backbone,
+        goal=args.goal,
+        obs=args.obs,
+        preset=args.preset,
+        horizon=args.horizon,
+        n_obs_steps=args.n_obs_steps,
+        n_action_steps=args.n_action_steps,
+        num_points=args.num_points,
+    )
+    if args.encoder and policy.goal != "text":
+        from torchrl_core.modules import load_outcome_encoder
+
+        policy.goal_dim = load_outcome_encoder(args.encoder)[1].embed_dim
+    cfg = PolicyTrainingConfig(
+        data=args.data,
+        out=args.out,
+        tasks=args.tasks,
+        policy=policy,
+        encoder=args.encoder,
+        prototypes=args.prototypes,
+        max_demos=args.max_demos,
+        epochs=args.epochs,
+        max_minutes=args.minutes,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        ema=not args.no_ema,
+        eval_every=args.eval_every,
+        eval_episodes=args.eval_episodes,
+        eval_envs=args.eval_envs,
+        eval_max_steps=args.eval_max_steps,
+        checkpoint_every=args.checkpoint_every,
+        logger=args.logger,
+        seed=args.seed,
+    )
+    result = train_policy(
+        cfg, resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress
+    )
+    print(f"policy       -> {result.policy_path}")
+    print(
+        f"steps {result.steps} ({result.epochs} epochs) in {result.seconds:.0f} s "
+        f"({result.iterations_per_second:.1f} it/s)"
+    )
+    for record in result.evaluations:
+        rates = ", ".join(
+            f"{task} {r['successes']}/{r['episodes']}" for task, r in record["tasks"].items()
+        )
+        print(f"epoch {record['epoch']:>5}: success {record['success_rate']:.2f} ({rates})")
+    return 0
+
+
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        help="success rate of a trained policy",
+        description=(
+            "Roll out a policy.pt from `torchrl-core train-policy` on each of its tasks (or "
+            "--tasks), on evaluation seeds disjoint from every demo seed; success = any step "
+            "succeeded. Prints the success rate with a 95% Wilson interval per task."
+        ),
+    )
+    p.add_argument("policy", help="a policy.pt")
+    p.add_argument("--tasks", nargs="+", default=None, help="tasks (default: the policy's)")
+    p.add_argument("--episodes", type=int, default=100, help="episodes per task")
+    p.add_argument("--envs", type=int, default=4, help="envs stepped together")
+    p.add_argument("--parallel", action="store_true", help="one process per env")
+    p.add_argument("--max-steps", type=int, default=300, help="episode limit")
+    p.add_argument("--seed", type=int, default=0, help="seed of the policy's sampling noise")
+    p.add_argument("--json", default=None, help="also write the results to this JSON file")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(func=_cmd_evaluate)
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from torchrl_core.pipeline.policy_training import load_policy
+    from torchrl_core.pipeline.results import wilson_interval
+
+    bundle = load_policy(args.policy)
+    tasks = args.tasks or bundle.tasks
+    results = {}
+    for task in tasks:
+        res = bundle.evaluate(
+            task,
+            args.episodes,
+            num_envs=args.envs,
+            max_steps=args.max_steps,
+            noise_seed=args.seed,
+            parallel=args.parallel,
+            progress=not args.no_progress,
+        )
+        lo, hi = wilson_interval(res.successes, res.episodes)
+        results[task] = res.to_dict() | {"wilson_95": [lo, hi]}
+        print(
+            f"{task:<28} {res.successes:>4}/{res.episodes:<4} {res.success_rate:6.1%}  "
+            f"[{lo:.1%}, {hi:.1%}]  {res.episodes_per_second:.2f} episodes/s"
+        )
+    if args.json:
+        from torchrl_core._io import atomic_write_text
+
+        atomic_write_text(args.json, json.dumps(results, indent=2))
+    return 0
+
+
 def _add_info(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "info",
@@ -451,6 +613,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_generate(sub)
     _add_train_encoder(sub)
     _add_build_prototypes(sub)
+    _add_train_policy(sub)
+    _add_evaluate(sub)
     _add_info(sub)
     _add_tasks(sub)
     return parser

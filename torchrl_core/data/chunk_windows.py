@@ -91,6 +91,7 @@ class ChunkWindowBuffer:
         self.anchor_keys = tuple(k for k in anchor_keys if k in keys)
         self.horizon, self.n_obs_steps = horizon, n_obs_steps
         generator = torch.Generator().manual_seed(seed)
+        self._generator = generator
         self._buffer = TensorDictReplayBuffer(
             storage=TensorStorage(storage),
             sampler=RandomSampler(),
@@ -103,6 +104,13 @@ class ChunkWindowBuffer:
 
     def __len__(self) -> int:
         return len(self._buffer)
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """The sampler's random state (to resume a training run exactly)."""
+        return {"generator": self._generator.get_state()}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        self._generator.set_state(state["generator"])
 
     def sample(self, batch_size: int | None = None) -> TensorDict:
         """``[B]`` windows (see the class doc)."""

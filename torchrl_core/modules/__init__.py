@@ -5,6 +5,7 @@ from __future__ import annotations
 from torchrl_core._chunk import DiffusionScheduleConfig
 from torchrl_core.modules.chunk_actors import DiffusionChunkActor, MeanFlowChunkActor
 from torchrl_core.modules.chunk_policy import GoalConditionedChunkPolicy
+from torchrl_core.modules.ema import ema_decay, make_ema
 from torchrl_core.modules.encoders import PointNetEncoder, StateEncoder
 from torchrl_core.modules.goal_conditioning import GOAL_VARIANTS, GoalConditioning, GoalVariant
 from torchrl_core.modules.normalization import ObsActionNormalizer, RangeNormalizer
@@ -25,6 +26,8 @@ from torchrl_core.modules.policy_encoder import ChunkObservationEncoder
 from torchrl_core.modules.unet1d import UNET_PRESETS, ConditionalUnet1D, SinusoidalTimeEmbedding
 
 __all__ = [
+    "ema_decay",
+    "make_ema",
     "GoalConditionedChunkPolicy",
     "BACKBONES",
     "CHECKPOINT_FORMAT",

@@ -1,7 +1,8 @@
-"""Training loops and evaluation: Stage I (outcome encoder), with Stage II/III to follow."""
+"""Training loops and evaluation: Stage I (outcome encoder) and Stage III (chunk policies)."""
 
 from __future__ import annotations
 
+from torchrl_core.pipeline.evaluation import EvaluationResult, evaluate_policy
 from torchrl_core.pipeline.outcome_diagnostics import (
     embed_frames,
     evaluate_outcome_encoder,
@@ -13,8 +14,34 @@ from torchrl_core.pipeline.outcome_training import (
     OutcomeTrainingResult,
     train_outcome_encoder,
 )
+from torchrl_core.pipeline.policy_config import (
+    BACKBONE_NAMES,
+    GOAL_METHODS,
+    OBSERVATIONS,
+    POLICY_PRESETS,
+    PolicyConfig,
+    build_policy,
+)
+from torchrl_core.pipeline.policy_env import (
+    ChunkSlice,
+    make_chunk_actor,
+    make_policy_env,
+    policy_env_obs_modes,
+)
 
 __all__ = [
+    "BACKBONE_NAMES",
+    "GOAL_METHODS",
+    "OBSERVATIONS",
+    "POLICY_PRESETS",
+    "ChunkSlice",
+    "EvaluationResult",
+    "PolicyConfig",
+    "build_policy",
+    "evaluate_policy",
+    "make_chunk_actor",
+    "make_policy_env",
+    "policy_env_obs_modes",
     "TRAINING_PRESETS",
     "OutcomeTrainingConfig",
     "OutcomeTrainingResult",

@@ -1,0 +1,251 @@
+"""Stage-III policy settings: backbone, goal method, observation, sizes; and the builder.
+
+A :class:`PolicyConfig` is everything needed to rebuild a :class:`GoalConditionedChunkPolicy`
+and its loss; it is saved with every checkpoint, so that loading never guesses.
+
+Goal methods (the ``--goal`` of ``torchrl-core train-policy``), paper Table 1 and Table 3:
+
+====================  ===================================  ========================================
+method                condition (paper eq. 6)              ``z_goal`` comes from
+====================  ===================================  ========================================
+``none``              ``[obs]`` (the backbone alone)       -
+``core``              ``[obs; z_t; z_goal]`` (CORE)        the task's goal prototype (Stage II)
+``text``              ``[obs; z_goal]`` ("+TEXT")          the task instruction's sentence embedding
+``no_z_t``            ``[obs; z_goal]`` ("w/o z_t")        the goal prototype
+``no_z_goal``         ``[obs; z_t]`` ("w/o z_goal")        -
+``random_goal``       ``[obs; z_t; z_goal]``               a random unit vector per episode
+``gated_delta``       ``[obs; z_t; z_goal; g(z_goal-z_t)]`` the goal prototype (the authors' release)
+====================  ===================================  ========================================
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+from torch import nn
+
+from torchrl_core.modules import (
+    UNET_PRESETS,
+    ChunkObservationEncoder,
+    ConditionalUnet1D,
+    DiffusionChunkActor,
+    GoalConditionedChunkPolicy,
+    GoalConditioning,
+    MeanFlowChunkActor,
+    ObsActionNormalizer,
+)
+from torchrl_core.objectives import DiffusionChunkLoss, MeanFlowLoss
+
+__all__ = [
+    "BACKBONE_NAMES",
+    "GOAL_METHODS",
+    "OBSERVATIONS",
+    "POLICY_PRESETS",
+    "PolicyConfig",
+    "build_policy",
+]
+
+BACKBONE_NAMES = ("dp3", "mp1")
+
+#: goal method -> (GoalConditioning variant, source of z_goal or None).
+GOAL_METHODS: dict[str, tuple[str, str | None]] = {
+    "none": ("none", None),
+    "core": ("core", "prototype"),
+    "text": ("no_z_t", "text"),
+    "no_z_t": ("no_z_t", "prototype"),
+    "no_z_goal": ("no_z_goal", None),
+    "random_goal": ("core", "random"),
+    "gated_delta": ("gated_delta", "prototype"),
+}
+
+#: observation setting -> the policy's observation keys (DP3: point cloud + robot state).
+OBSERVATIONS: dict[str, tuple[str, ...]] = {
+    "point_cloud": ("point_cloud", "agent_pos"),
+    "state": ("state",),
+}
+
+#: model sizes: ``cpu`` fits 2 CPU threads; ``paper`` is DP3 / MP1's (use a GPU).
+POLICY_PRESETS: dict[str, dict[str, Any]] = {
+    "cpu": {
+        "down_dims": UNET_PRESETS["cpu"],
+        "pc_hidden": (32, 64, 128),
+        "pc_out": 64,
+        "agent_hidden": 64,
+        "state_out": 64,
+        "state_hidden": (256, 256),
+    },
+    "paper": {
+        "down_dims": UNET_PRESETS["paper"],
+        "pc_hidden": (64, 128, 256),
+        "pc_out": 64,
+        "agent_hidden": 64,
+        "state_out": 64,
+        "state_hidden": (256, 256),
+    },
+}
+
+_TEXT_DIM = 384  # all-MiniLM-L6-v2
+
+
+@dataclass
+class PolicyConfig:
+    """The architecture of a Stage-III policy.
+
+    Attributes:
+        backbone: ``"dp3"`` (diffusion, DDIM sampling) or ``"mp1"`` (MeanFlow, one step).
+        goal: goal method, one of :data:`GOAL_METHODS`.
+        obs: ``"point_cloud"`` (point cloud + agent_pos, as DP3) or ``"state"``.
+        preset: model sizes, one of :data:`POLICY_PRESETS`.
+        horizon, n_obs_steps, n_action_steps: ``H``, ``T_o`` and the executed actions per chunk.
+            The defaults are DP3's current 16 / 2 / 8 (the DP3 and MP1 papers used 4 / 2 / 3 and
+            4 / 2 / 4).
+        num_points: points per cloud the policy (and ``z_t``) reads: the prefix of the stored
+            farthest-point-sampled cloud, or the env's cloud size at evaluation.
+        action_dim: size of the action (4 in Meta-World).
+        state_dim, agent_pos_dim: sizes of the low-dimensional observations.
+        goal_dim: size of ``z_t`` / ``z_goal`` (the outcome encoder's ``embed_dim``; 384 for text).
+        num_inference_steps: DDIM steps (dp3) or MeanFlow steps (mp1).
+        overrides: explicit model sizes that replace the preset's (keys of :data:`POLICY_PRESETS`).
+    """
+
+    backbone: str = "dp3"
+    goal: str = "none"
+    obs: str = "point_cloud"
+    preset: str = "cpu"
+    horizon: int = 16
+    n_obs_steps: int = 2
+    n_action_steps: int = 8
+    num_points: int = 512
+    action_dim: int = 4
+    state_dim: int = 18
+    agent_pos_dim: int = 9
+    goal_dim: int = 64
+    num_inference_steps: int | None = None
+    overrides: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        _choice("backbone", self.backbone, BACKBONE_NAMES)
+        _choice("goal", self.goal, tuple(GOAL_METHODS))
+        _choice("obs", self.obs, tuple(OBSERVATIONS))
+        _choice("preset", self.preset, tuple(POLICY_PRESETS))
+        for name in ("horizon", "n_obs_steps", "n_action_steps", "num_points", "action_dim"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+        if self.horizon < self.n_obs_steps - 1 + self.n_action_steps:
+            raise ValueError(
+                f"horizon ({self.horizon}) must cover the executed actions: it needs >= "
+                f"n_obs_steps - 1 + n_action_steps = {self.n_obs_steps - 1 + self.n_action_steps}."
+            )
+        unknown = set(self.overrides) - set(POLICY_PRESETS["cpu"])
+        if unknown:
+            raise ValueError(
+                f"unknown model-size override(s) {sorted(unknown)}; accepted: "
+                f"{sorted(POLICY_PRESETS['cpu'])}."
+            )
+        if self.goal == "text":
+            self.goal_dim = _TEXT_DIM
+        if self.num_inference_steps is None:
+            self.num_inference_steps = 10 if self.backbone == "dp3" else 1
+
+    @property
+    def variant(self) -> str:
+        """The :class:`GoalConditioning` variant of :attr:`goal`."""
+        return GOAL_METHODS[self.goal][0]
+
+    @property
+    def goal_source(self) -> str | None:
+        """Where ``z_goal`` comes from: ``"prototype"``, ``"text"``, ``"random"`` or ``None``."""
+        return GOAL_METHODS[self.goal][1]
+
+    @property
+    def needs_z_t(self) -> bool:
+        """Whether the policy reads ``z_t`` (so it needs an outcome encoder)."""
+        return self.variant in ("core", "no_z_goal", "gated_delta")
+
+    @property
+    def obs_keys(self) -> tuple[str, ...]:
+        """The policy's own observation keys (without ``z_t``)."""
+        return OBSERVATIONS[self.obs]
+
+    @property
+    def sizes(self) -> dict[str, Any]:
+        """The model sizes: the preset's, with :attr:`overrides` applied."""
+        return {**POLICY_PRESETS[self.preset], **self.overrides}
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown PolicyConfig field(s) {sorted(unknown)}.")
+        return cls(**data)
+
+
+def _choice(name: str, value: Any, accepted: tuple[str, ...]) -> None:
+    if value not in accepted:
+        raise ValueError(f"unknown {name} {value!r}; accepted values: {list(accepted)}.")
+
+
+def build_policy(
+    cfg: PolicyConfig, normalizer: ObsActionNormalizer | None = None
+) -> tuple[GoalConditionedChunkPolicy, nn.Module]:
+    """Builds the policy and its backbone loss (sharing one denoiser network).
+
+    Args:
+        cfg: the architecture.
+        normalizer: a fitted normaliser (training), or ``None`` for an empty one that a
+            checkpoint's ``state_dict`` fills (loading: nothing is refitted).
+
+    Returns:
+        ``(policy, loss)``: a :class:`GoalConditionedChunkPolicy` writing ``"action_chunk"`` in
+        the env's action range, and a :class:`DiffusionChunkLoss` or :class:`MeanFlowLoss`.
+
+    Examples:
+        >>> policy, loss = build_policy(PolicyConfig(backbone="mp1", goal="core", obs="state"))
+        >>> type(loss).__name__, policy.goal.variant, policy.in_keys[-1]
+        ('MeanFlowLoss', 'core', 'z_goal')
+    """
+    sizes = cfg.sizes
+    pc = cfg.obs == "point_cloud"
+    obs_encoder = ChunkObservationEncoder(
+        point_cloud_key="point_cloud" if pc else None,
+        agent_pos_key="agent_pos" if pc else None,
+        state_key=None if pc else "state",
+        n_obs_steps=cfg.n_obs_steps,
+        pc_hidden=sizes["pc_hidden"],
+        pc_out=sizes["pc_out"],
+        agent_pos_dim=cfg.agent_pos_dim,
+        agent_hidden=sizes["agent_hidden"],
+        state_dim=cfg.state_dim,
+        state_out=sizes["state_out"],
+        state_hidden=sizes["state_hidden"],
+    )
+    goal = GoalConditioning(obs_encoder.out_dim, cfg.goal_dim, variant=cfg.variant)
+    dp3 = cfg.backbone == "dp3"
+    net = ConditionalUnet1D(
+        cfg.action_dim,
+        goal.out_dim,
+        down_dims=sizes["down_dims"],
+        num_time_inputs=1 if dp3 else 2,
+        # MeanFlow times live in [0, 1]; scale them to the frequencies of 100 diffusion steps.
+        time_scale=1.0 if dp3 else 100.0,
+    )
+    if dp3:
+        loss: nn.Module = DiffusionChunkLoss(net, cfg.horizon, cfg.action_dim)
+        actor = DiffusionChunkActor.from_loss(loss, num_inference_steps=cfg.num_inference_steps)
+    else:
+        loss = MeanFlowLoss(net, cfg.horizon, cfg.action_dim)
+        actor = MeanFlowChunkActor.from_loss(loss, num_steps=cfg.num_inference_steps)
+    policy = GoalConditionedChunkPolicy(
+        obs_encoder,
+        goal,
+        actor,
+        ObsActionNormalizer() if normalizer is None else normalizer,
+        obs_keys=cfg.obs_keys,
+    )
+    return policy, loss

@@ -1,0 +1,205 @@
+"""The environment side of a Stage-III policy: CORE transforms, observation history, chunk execution.
+
+:func:`make_policy_env` stacks, on a (batched) Meta-World env, what the policy reads::
+
+    base env (point_cloud / agent_pos / state, task_id, success)
+      -> InitTracker                      ("is_init": restarts the action chunk at each reset)
+      -> OutcomeEmbeddingTransform        ("z_t" = f_phi(observation), when the policy reads z_t)
+      -> goal transform                   ("z_goal": prototype, text or random, when needed)
+      -> UnsqueezeTransform + CatFrames   (("observation", k) [T_o, ...], first step repeated)
+
+and :func:`make_chunk_actor` wraps the policy for receding-horizon execution: it predicts a
+chunk of ``H`` actions and executes ``n_action_steps`` of them, starting at the current step
+(index ``T_o - 1`` of the chunk, as DP3), with TorchRL's ``MultiStepActorWrapper``.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.envs import (
+    CatFrames,
+    Compose,
+    EnvBase,
+    InitTracker,
+    ParallelEnv,
+    SerialEnv,
+    Transform,
+    TransformedEnv,
+    UnsqueezeTransform,
+)
+from torchrl.modules.tensordict_module.actors import MultiStepActorWrapper
+
+from torchrl_core.data.generation import SEED_OFFSETS
+from torchrl_core.envs import make_metaworld_env
+from torchrl_core.modules import GoalConditionedChunkPolicy
+from torchrl_core.pipeline.policy_config import PolicyConfig
+from torchrl_core.transforms import OutcomeEmbeddingTransform
+
+__all__ = ["ChunkSlice", "make_chunk_actor", "make_policy_env", "policy_env_obs_modes"]
+
+HISTORY_KEY = "observation"
+_CLOUD_KEYS = ("point_cloud",)
+
+
+def policy_env_obs_modes(cfg: PolicyConfig, encoder_obs_key: str | None = None) -> tuple[str, ...]:
+    """The env observation modes a policy (and its outcome encoder) reads."""
+    modes = list(cfg.obs_keys)
+    if cfg.needs_z_t and encoder_obs_key is not None and encoder_obs_key not in modes:
+        modes.append(encoder_obs_key)
+    return tuple(modes)
+
+
+def _history_transforms(keys: Sequence[str], n_obs_steps: int) -> list[Transform]:
+    """Unsqueeze a time dim and stack ``n_obs_steps`` frames of each key (per tensor rank)."""
+    out: list[Transform] = []
+    for dim, group in (
+        (-3, [k for k in keys if k in _CLOUD_KEYS]),
+        (-2, [k for k in keys if k not in _CLOUD_KEYS]),
+    ):
+        if not group:
+            continue
+        tmp = [f"_frame_{k}" for k in group]
+        out.append(UnsqueezeTransform(dim, in_keys=list(group), out_keys=tmp))
+        out.append(
+            CatFrames(
+                N=n_obs_steps,
+                dim=dim,
+                in_keys=tmp,
+                out_keys=[(HISTORY_KEY, k) for k in group],
+                padding="same",
+            )
+        )
+    return out
+
+
+def make_policy_env(
+    task: str,
+    cfg: PolicyConfig,
+    *,
+    encoder: nn.Module | None = None,
+    encoder_obs_key: str | None = None,
+    goal_transform: Transform | None = None,
+    num_envs: int = 1,
+    parallel: bool = False,
+    seed: int = SEED_OFFSETS["eval"],
+    max_episode_steps: int = 300,
+    terminate_on_success: bool = True,
+    **env_kwargs,
+) -> TransformedEnv:
+    """A batched Meta-World env ``[num_envs]`` that feeds a Stage-III policy.
+
+    Args:
+        task: the Meta-World task.
+        cfg: the policy's config (observation, ``T_o``, cloud size, goal method).
+
+    Keyword Args:
+        encoder: the frozen outcome encoder ``f_phi`` (required when the policy reads ``z_t``).
+        encoder_obs_key: the observation ``f_phi`` reads (its config's ``obs_key``).
+        goal_transform: writes ``"z_goal"`` (a :class:`~torchrl_core.transforms.GoalPrototypeTransform`
+            or :class:`~torchrl_core.transforms.TextGoalTransform`); required when the goal
+            method has a ``z_goal``.
+        num_envs: envs stepped together (one batch for the policy and the encoder).
+        parallel: one process per env (:class:`~torchrl.envs.ParallelEnv`) instead of one
+            process (:class:`~torchrl.envs.SerialEnv`).
+        seed: env ``j`` draws its episodes from a generator seeded ``seed + j``. The default is
+            the evaluation range of :data:`~torchrl_core.data.SEED_OFFSETS`, disjoint from
+            every demo seed.
+        max_episode_steps: episode limit.
+        terminate_on_success: end episodes at their first success.
+        **env_kwargs: more :func:`~torchrl_core.envs.make_metaworld_env` arguments.
+
+    Examples:
+        >>> from torchrl_core.pipeline import PolicyConfig
+        >>> cfg = PolicyConfig(obs="state", goal="none")
+        >>> env = make_policy_env("reach", cfg, num_envs=2)
+        >>> env.reset()["observation", "state"].shape
+        torch.Size([2, 2, 18])
+        >>> env.close()
+    """
+    if cfg.needs_z_t and (encoder is None or encoder_obs_key is None):
+        raise ValueError(
+            f"goal method {cfg.goal!r} reads z_t: pass the outcome encoder and its encoder_obs_key."
+        )
+    if cfg.goal_source is not None and goal_transform is None:
+        raise ValueError(
+            f"goal method {cfg.goal!r} reads z_goal ({cfg.goal_source}): pass a goal_transform."
+        )
+    if not isinstance(num_envs, int) or num_envs < 1:
+        raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}.")
+    modes = policy_env_obs_modes(cfg, encoder_obs_key)
+    factories = [
+        functools.partial(
+            make_metaworld_env,
+            task,
+            obs=modes,
+            num_points=cfg.num_points,
+            seed=seed + j,
+            max_episode_steps=max_episode_steps,
+            terminate_on_success=terminate_on_success,
+            **env_kwargs,
+        )
+        for j in range(num_envs)
+    ]
+    batched = (ParallelEnv if parallel else SerialEnv)(num_envs, factories)
+    transforms: list[Transform] = [InitTracker()]
+    history = list(cfg.obs_keys)
+    if cfg.needs_z_t:
+        transforms.append(OutcomeEmbeddingTransform(encoder, in_keys=[encoder_obs_key]))
+        history.append("z_t")
+    if cfg.goal_source is not None:
+        transforms.append(goal_transform)
+    transforms += _history_transforms(history, cfg.n_obs_steps)
+    return TransformedEnv(batched, Compose(*transforms))
+
+
+class ChunkSlice(nn.Module):
+    """Picks the executed part of a chunk: ``n`` actions from index ``start``."""
+
+    def __init__(self, start: int, n: int) -> None:
+        super().__init__()
+        self.start, self.n = int(start), int(n)
+
+    def forward(self, chunk: torch.Tensor) -> torch.Tensor:
+        return chunk[..., self.start : self.start + self.n, :]
+
+
+def make_chunk_actor(
+    policy: GoalConditionedChunkPolicy, n_obs_steps: int, n_action_steps: int
+) -> MultiStepActorWrapper:
+    """Receding-horizon actor: one chunk every ``n_action_steps`` env steps (and at each reset).
+
+    Examples:
+        >>> from torchrl_core.pipeline import PolicyConfig, build_policy
+        >>> cfg = PolicyConfig(obs="state", goal="none")
+        >>> policy, _ = build_policy(cfg)
+        >>> actor = make_chunk_actor(policy, cfg.n_obs_steps, cfg.n_action_steps)
+        >>> actor.n_steps
+        8
+    """
+    if n_obs_steps - 1 + n_action_steps > policy.actor.horizon:
+        raise ValueError(
+            f"the policy's chunks have {policy.actor.horizon} actions; executing {n_action_steps} "
+            f"from index {n_obs_steps - 1} needs {n_obs_steps - 1 + n_action_steps}."
+        )
+    execute = TensorDictModule(
+        ChunkSlice(n_obs_steps - 1, n_action_steps),
+        in_keys=[policy.out_keys[0]],
+        out_keys=["action_chunk_exec"],
+    )
+    return MultiStepActorWrapper(
+        TensorDictSequential(policy, execute),
+        n_steps=n_action_steps,
+        chunk_keys=["action_chunk_exec"],
+        action_keys=["action"],
+    )
+
+
+def close_env(env: EnvBase) -> None:
+    """Closes an env, ignoring one that is already closed."""
+    if not env.is_closed:
+        env.close()

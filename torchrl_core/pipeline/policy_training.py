@@ -1,0 +1,699 @@
+"""Stage III: trains a goal-conditioned chunk policy on robot demos, evaluates it, saves it.
+
+``train_policy`` reads the robot demos of one or several tasks (multi-task: one policy, each
+window conditioned on its own task's goal), caches ``z_t = f_phi(o_t)`` and ``z_goal`` on every
+frame (both frozen, so computed once), fits the normalisers, and trains the backbone's own loss
+(paper eq. 6-7: only the condition changes) with AdamW, a cosine schedule with warm-up and an EMA
+of the weights. Every ``eval_every`` epochs the EMA policy is rolled out in each task
+(``eval_episodes`` episodes on the periodic-evaluation seed range) and the success rates are
+logged. Checkpoints hold everything needed to resume exactly; the final ``policy.pt`` is
+self-contained (architecture, EMA weights with the fitted normalisers, the frozen encoder, the
+goal table), so :func:`load_policy` needs nothing else.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torchrl import torchrl_logger
+from torchrl.record.loggers import get_logger
+from tqdm.auto import tqdm
+
+from torchrl_core._io import atomic_torch_save, atomic_write_text
+from torchrl_core.data import ChunkWindowBuffer, DemoDataset
+from torchrl_core.data.dataset import find_demo_datasets, read_metadata
+from torchrl_core.data.generation import SEED_OFFSETS
+from torchrl_core.envs.tasks import TASK_INSTRUCTIONS, resolve_task_name, task_id
+from torchrl_core.modules import (
+    GoalConditionedChunkPolicy,
+    ObsActionNormalizer,
+    OutcomeEncoderConfig,
+    encoder_fingerprint,
+    load_outcome_encoder,
+    make_ema,
+)
+from torchrl_core.pipeline.evaluation import EvaluationResult, evaluate_policy
+from torchrl_core.pipeline.policy_config import PolicyConfig, build_policy
+from torchrl_core.pipeline.policy_env import make_chunk_actor, make_policy_env
+from torchrl_core.transforms import GoalPrototypeTransform, OutcomeEmbeddingTransform
+
+__all__ = [
+    "POLICY_FORMAT",
+    "PERIODIC_EVAL_SEED",
+    "PolicyBundle",
+    "PolicyTrainingConfig",
+    "PolicyTrainingResult",
+    "load_policy",
+    "train_policy",
+]
+
+POLICY_FORMAT = "torchrl_core.policy"
+POLICY_FORMAT_VERSION = 1
+#: periodic evaluations during training use their own seeds, so the final (honest) evaluation on
+#: ``SEED_OFFSETS["eval"]`` never reuses the episodes that a best-checkpoint choice looked at.
+PERIODIC_EVAL_SEED = SEED_OFFSETS["eval"] + 500_000
+
+
+@dataclass
+class PolicyTrainingConfig:
+    """Everything a Stage-III run depends on (saved with its checkpoints).
+
+    Attributes:
+        data: robot-demo dataset folders, or roots searched for them (kind ``robot`` only).
+        out: run folder.
+        tasks: the tasks (several: one multi-task policy); default: every task found.
+        policy: the architecture (:class:`PolicyConfig` or its dict).
+        encoder: Stage-I ``encoder.pt`` (goal methods that read ``z_t`` or a prototype).
+        prototypes: Stage-II prototype bank (goal methods with a prototype ``z_goal``).
+        max_demos: use at most this many robot demos per task (the first ones).
+        epochs: passes over the windows; ``max_minutes`` stops earlier on a wall-clock budget.
+        batch_size, lr, weight_decay, warmup_steps: AdamW with a cosine schedule (DP3: 128, 1e-4,
+            1e-6, 500).
+        ema, ema_power, ema_max_decay: EMA of the weights (evaluated and saved).
+        eval_every: epochs between evaluations (0: none); ``eval_episodes`` per task;
+            ``eval_envs`` envs stepped together; ``eval_max_steps`` per episode.
+        log_every: steps between logged losses; ``checkpoint_every``: epochs between checkpoints.
+        logger: TorchRL logger type (``"csv"``, ``"tensorboard"``, ``"wandb"``...) or ``""``.
+        seed: seeds the model, the sampler and the evaluation noise.
+    """
+
+    data: list[str]
+    out: str
+    tasks: list[str] | None = None
+    policy: PolicyConfig | dict[str, Any] = field(default_factory=PolicyConfig)
+    encoder: str | None = None
+    prototypes: str | None = None
+    max_demos: int | None = None
+    epochs: int = 100
+    max_minutes: float | None = None
+    batch_size: int = 64
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    warmup_steps: int = 100
+    ema: bool = True
+    ema_power: float = 0.75
+    ema_max_decay: float = 0.9999
+    eval_every: int = 0
+    eval_episodes: int = 20
+    eval_envs: int = 4
+    eval_max_steps: int = 300
+    log_every: int = 50
+    checkpoint_every: int = 10
+    logger: str = "csv"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        self.data = [
+            str(p) for p in ([self.data] if isinstance(self.data, (str, Path)) else self.data)
+        ]
+        if isinstance(self.policy, dict):
+            self.policy = PolicyConfig.from_dict(self.policy)
+        if self.tasks is not None:
+            self.tasks = [resolve_task_name(t) for t in self.tasks]
+        for name in ("epochs", "batch_size", "eval_episodes", "eval_envs", "eval_max_steps"):
+            _positive(name, getattr(self, name))
+        for name in ("log_every", "checkpoint_every"):
+            _positive(name, getattr(self, name))
+        if self.eval_every < 0:
+            raise ValueError(f"eval_every must be >= 0 (0: no evaluation), got {self.eval_every}.")
+        if self.max_demos is not None:
+            _positive("max_demos", self.max_demos)
+        source = self.policy.goal_source
+        if (self.policy.needs_z_t or source == "prototype") and not self.encoder:
+            raise ValueError(
+                f"goal method {self.policy.goal!r} needs the Stage-I encoder: pass encoder= "
+                "(CLI --encoder runs/encoder/encoder.pt)."
+            )
+        if source == "prototype" and not self.prototypes:
+            raise ValueError(
+                f"goal method {self.policy.goal!r} needs goal prototypes: pass prototypes= "
+                "(CLI --prototypes runs/prototypes.pt, from `torchrl-core build-prototypes`)."
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _positive(name: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+
+
+@dataclass
+class PolicyTrainingResult:
+    """Paths and numbers of a finished Stage-III run."""
+
+    policy_path: Path
+    steps: int
+    epochs: int
+    seconds: float
+    iterations_per_second: float
+    evaluations: list[dict[str, Any]]
+
+
+@dataclass
+class PolicyBundle:
+    """A loaded Stage-III policy with what its environments need.
+
+    Attributes:
+        policy: the (EMA) policy, in eval mode.
+        config: its architecture.
+        tasks: the tasks it was trained on.
+        encoder: the frozen outcome encoder (``None`` when the goal method does not read ``z_t``).
+        encoder_obs_key: the observation the encoder reads.
+        goal_table: ``{task_id: z_goal}`` (``None`` when the goal method has no ``z_goal``).
+        meta: the rest of the file (training config, evaluations, versions).
+    """
+
+    policy: GoalConditionedChunkPolicy
+    config: PolicyConfig
+    tasks: list[str]
+    encoder: nn.Module | None
+    encoder_obs_key: str | None
+    goal_table: dict[int, torch.Tensor] | None
+    meta: dict[str, Any]
+
+    def goal_transform(self) -> GoalPrototypeTransform | None:
+        """A fresh transform writing ``z_goal`` (random per episode for ``random_goal``)."""
+        return _goal_transform(self.config, self.goal_table, seed=self.meta.get("seed", 0))
+
+    def make_env(self, task: str, **kwargs: Any):
+        """:func:`~torchrl_core.pipeline.make_policy_env` for this policy."""
+        task = resolve_task_name(task)
+        if task not in self.tasks:
+            raise ValueError(f"this policy was trained on {self.tasks}, not on {task!r}.")
+        return make_policy_env(
+            task,
+            self.config,
+            encoder=self.encoder,
+            encoder_obs_key=self.encoder_obs_key,
+            goal_transform=self.goal_transform(),
+            **kwargs,
+        )
+
+    def actor(self):
+        """The receding-horizon actor (:func:`~torchrl_core.pipeline.make_chunk_actor`)."""
+        return make_chunk_actor(self.policy, self.config.n_obs_steps, self.config.n_action_steps)
+
+    def evaluate(
+        self,
+        task: str,
+        episodes: int,
+        *,
+        num_envs: int = 4,
+        max_steps: int = 300,
+        seed: int = SEED_OFFSETS["eval"],
+        noise_seed: int = 0,
+        progress: bool = False,
+        **env_kwargs: Any,
+    ) -> EvaluationResult:
+        """Success rate on ``episodes`` episodes of ``task`` (seeds from ``seed`` on)."""
+        env = self.make_env(
+            task,
+            num_envs=min(num_envs, episodes),
+            seed=seed,
+            max_episode_steps=max_steps,
+            **env_kwargs,
+        )
+        try:
+            return evaluate_policy(
+                self.actor(), env, episodes, max_steps=max_steps, seed=noise_seed, progress=progress
+            )
+        finally:
+            env.close()
+
+
+# ----------------------------------------------------------------------------- data
+
+
+def _find_robot_datasets(cfg: PolicyTrainingConfig) -> dict[str, list[DemoDataset]]:
+    paths: list[Path] = []
+    for p in map(Path, cfg.data):
+        paths += [p] if (p / "metadata.json").is_file() else find_demo_datasets(p)
+    by_task: dict[str, list[DemoDataset]] = {}
+    for p in dict.fromkeys(paths):
+        meta = read_metadata(p)
+        if meta["kind"] == "robot" and (cfg.tasks is None or meta["task"] in cfg.tasks):
+            by_task.setdefault(meta["task"], []).append(DemoDataset(p))
+    missing = [t for t in (cfg.tasks or []) if t not in by_task]
+    if not by_task or missing:
+        raise ValueError(
+            f"No robot-demo dataset found in {cfg.data} for "
+            f"{missing or cfg.tasks or 'any task'}: generate some with `torchrl-core generate`."
+        )
+    return dict(sorted(by_task.items()))
+
+
+def _task_frames(datasets: list[DemoDataset], cfg: PolicyTrainingConfig) -> TensorDict:
+    frames = torch.cat([ds.data.to_tensordict() for ds in datasets])
+    if cfg.max_demos is not None:
+        episodes = frames["episode"].unique(sorted=True)[: cfg.max_demos]
+        frames = frames[torch.isin(frames["episode"], episodes)]
+    pc = cfg.policy.num_points
+    for key in ("point_cloud", ("next", "point_cloud")):
+        if key in frames.keys(True):
+            cloud = frames.get(key)
+            if cloud.shape[-2] < pc:
+                raise ValueError(
+                    f"the datasets store {cloud.shape[-2]}-point clouds; the policy asks for "
+                    f"num_points={pc}."
+                )
+            # farthest point sampling is sequential: a prefix of the cloud is its FPS subset
+            frames.set(key, cloud[..., :pc, :].contiguous())
+    return frames
+
+
+def _load_encoder(path: str | None) -> tuple[nn.Module | None, OutcomeEncoderConfig | None]:
+    if not path:
+        return None, None
+    encoder, enc_cfg, _ = load_outcome_encoder(path)
+    return encoder.eval().requires_grad_(False), enc_cfg
+
+
+def _goal_table(
+    cfg: PolicyTrainingConfig, tasks: Sequence[str], encoder: nn.Module | None
+) -> dict[int, torch.Tensor] | None:
+    source = cfg.policy.goal_source
+    if source is None:
+        return None
+    if source == "text":
+        from torchrl_core.transforms.text_goal import embed_texts
+
+        vectors = embed_texts([TASK_INSTRUCTIONS[t] for t in tasks])
+        return {task_id(t): v for t, v in zip(tasks, vectors, strict=True)}
+    if source == "random":
+        # only the size matters: each episode draws its own random unit vector
+        return {task_id(t): torch.zeros(cfg.policy.goal_dim) for t in tasks}
+    from torchrl_core.prototypes import GoalPrototypeBank
+
+    bank = GoalPrototypeBank.load(cfg.prototypes, encoder=encoder)
+    missing = [t for t in tasks if t not in bank]
+    if missing:
+        raise ValueError(
+            f"the prototype bank {cfg.prototypes} has no prototype for {missing} "
+            f"(it has {list(bank.tasks)}): run `torchrl-core build-prototypes` for them."
+        )
+    return {task_id(t): bank[t] for t in tasks}
+
+
+def _goal_transform(
+    policy_cfg: PolicyConfig, table: dict[int, torch.Tensor] | None, seed: int
+) -> GoalPrototypeTransform | None:
+    if table is None:
+        return None
+    mode = "random" if policy_cfg.goal_source == "random" else "prototype"
+    # random mode reads the episode id of dataset frames; in an env it counts episodes itself
+    return GoalPrototypeTransform(table, mode=mode, seed=seed, episode_key="episode_uid")
+
+
+def _prepare_frames(
+    cfg: PolicyTrainingConfig,
+    by_task: dict[str, list[DemoDataset]],
+    encoder: nn.Module | None,
+    encoder_obs_key: str | None,
+    goal: GoalPrototypeTransform | None,
+) -> list[TensorDict]:
+    out = []
+    for task, datasets in by_task.items():
+        frames = _task_frames(datasets, cfg)
+        frames.set("episode_uid", task_id(task) * 1_000_000 + frames["episode"].long())
+        if cfg.policy.needs_z_t:
+            if encoder_obs_key not in frames.keys():
+                raise KeyError(
+                    f"the encoder reads {encoder_obs_key!r}, which the {task} robot demos lack "
+                    f"(they have {sorted(map(str, frames.keys()))})."
+                )
+            OutcomeEmbeddingTransform(encoder, in_keys=[encoder_obs_key], batch_chunk=4096)(frames)
+        if goal is not None:
+            goal(frames)
+        out.append(frames)
+    return out
+
+
+# ----------------------------------------------------------------------------- files
+
+
+def _prepare_out_dir(out: Path, *, resume: bool, overwrite: bool) -> Path | None:
+    checkpoint = out / "checkpoint.pt"
+    if out.exists() and any(out.iterdir()):
+        if resume and checkpoint.exists():
+            return checkpoint
+        if not overwrite:
+            raise FileExistsError(
+                f"{out} is not empty; pass resume=True (CLI: --resume) to continue its run, or "
+                "overwrite=True (CLI: --overwrite) to start again."
+            )
+        if not (out / "policy_config.json").exists():
+            raise FileExistsError(
+                f"{out} holds something other than a policy run; not replacing it."
+            )
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    return None
+
+
+# ``epochs`` fixes the length of the cosine schedule, so a resumed run must keep it.
+_RESUME_MAY_CHANGE = {"max_minutes", "log_every", "checkpoint_every", "logger"}
+
+
+def _check_resumable(saved: dict[str, Any], wanted: dict[str, Any], path: Path) -> None:
+    differ = [k for k in wanted if k not in _RESUME_MAY_CHANGE and saved.get(k) != wanted[k]]
+    if differ:
+        raise ValueError(
+            f"Cannot resume {path}: it was trained with other settings ({', '.join(differ)}). "
+            "Start a new run (another out folder, or overwrite)."
+        )
+
+
+def _save_policy_file(
+    path: Path,
+    policy: GoalConditionedChunkPolicy,
+    cfg: PolicyTrainingConfig,
+    tasks: list[str],
+    encoder: nn.Module | None,
+    enc_cfg: OutcomeEncoderConfig | None,
+    table: dict[int, torch.Tensor] | None,
+    extra: dict[str, Any],
+) -> None:
+    import torchrl
+
+    atomic_torch_save(
+        {
+            "format": POLICY_FORMAT,
+            "format_version": POLICY_FORMAT_VERSION,
+            "policy_config": cfg.policy.to_dict(),
+            "state_dict": policy.state_dict(),
+            "tasks": tasks,
+            "encoder": None
+            if encoder is None
+            else {
+                "config": enc_cfg.to_dict(),
+                "state_dict": encoder.state_dict(),
+                "fingerprint": encoder_fingerprint(encoder),
+            },
+            "goal_table": table,
+            "seed": cfg.seed,
+            "training": cfg.to_dict(),
+            "versions": {"torch": torch.__version__, "torchrl": torchrl.__version__},
+            **extra,
+        },
+        path,
+    )
+
+
+def load_policy(path: str | Path, map_location: Any = "cpu") -> PolicyBundle:
+    """Reads a ``policy.pt`` written by :func:`train_policy` (no refitting, no other file).
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+        ValueError: not a torchrl_core policy file, or an unknown format version.
+
+    Examples:
+        >>> load_policy("/nonexistent/policy.pt")
+        Traceback (most recent call last):
+        ...
+        FileNotFoundError: no policy file at '/nonexistent/policy.pt'.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no policy file at {str(path)!r}.")
+    state = torch.load(path, map_location=map_location, weights_only=False)
+    if not isinstance(state, dict) or state.get("format") != POLICY_FORMAT:
+        raise ValueError(f"{path} is not a torchrl_core policy file (format {POLICY_FORMAT!r}).")
+    if state.get("format_version") != POLICY_FORMAT_VERSION:
+        raise ValueError(
+            f"{path} has policy format version {state.get('format_version')}; this torchrl_core "
+            f"reads version {POLICY_FORMAT_VERSION}."
+        )
+    cfg = PolicyConfig.from_dict(state["policy_config"])
+    policy, _ = build_policy(cfg)
+    policy.load_state_dict(state["state_dict"])
+    policy.eval()
+    encoder = obs_key = None
+    if state["encoder"] is not None:
+        enc_cfg = OutcomeEncoderConfig.from_dict(state["encoder"]["config"])
+        encoder = enc_cfg.build_encoder()
+        encoder.load_state_dict(state["encoder"]["state_dict"])
+        encoder.eval().requires_grad_(False)
+        obs_key = enc_cfg.obs_key
+    meta = {
+        k: v
+        for k, v in state.items()
+        if k not in ("state_dict", "encoder", "goal_table", "policy_config")
+    }
+    return PolicyBundle(
+        policy=policy,
+        config=cfg,
+        tasks=list(state["tasks"]),
+        encoder=encoder,
+        encoder_obs_key=obs_key,
+        goal_table=state["goal_table"],
+        meta=meta,
+    )
+
+
+# ----------------------------------------------------------------------------- training
+
+
+def _evaluate_tasks(
+    bundle_policy: GoalConditionedChunkPolicy,
+    cfg: PolicyTrainingConfig,
+    tasks: list[str],
+    encoder: nn.Module | None,
+    encoder_obs_key: str | None,
+    table: dict[int, torch.Tensor] | None,
+) -> dict[str, dict[str, int]]:
+    actor = make_chunk_actor(bundle_policy, cfg.policy.n_obs_steps, cfg.policy.n_action_steps)
+    results = {}
+    for task in tasks:
+        env = make_policy_env(
+            task,
+            cfg.policy,
+            encoder=encoder,
+            encoder_obs_key=encoder_obs_key,
+            goal_transform=_goal_transform(cfg.policy, table, cfg.seed),
+            num_envs=min(cfg.eval_envs, cfg.eval_episodes),
+            seed=PERIODIC_EVAL_SEED,
+            max_episode_steps=cfg.eval_max_steps,
+        )
+        try:
+            res = evaluate_policy(
+                actor, env, cfg.eval_episodes, max_steps=cfg.eval_max_steps, seed=cfg.seed
+            )
+        finally:
+            env.close()
+        results[task] = {"successes": res.successes, "episodes": res.episodes}
+    return results
+
+
+def train_policy(
+    cfg: PolicyTrainingConfig,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> PolicyTrainingResult:
+    """Runs Stage III and writes ``policy.pt``, ``evaluations.json`` and the logs.
+
+    Examples:
+        >>> cfg = PolicyTrainingConfig(
+        ...     data=["data/demos"], out="runs/policy", tasks=["drawer-open"],
+        ...     policy=PolicyConfig(backbone="mp1", goal="core", obs="state"),
+        ...     encoder="runs/encoder/encoder.pt", prototypes="runs/prototypes.pt",
+        ...     epochs=50, eval_every=10)  # doctest: +SKIP
+        >>> result = train_policy(cfg)  # doctest: +SKIP
+        >>> result.evaluations[-1]["tasks"]["drawer-open"]  # doctest: +SKIP
+        {'successes': 17, 'episodes': 20}
+    """
+    out = Path(cfg.out)
+    checkpoint_path = _prepare_out_dir(out, resume=resume, overwrite=overwrite)
+    atomic_write_text(out / "policy_config.json", json.dumps(cfg.to_dict(), indent=2))
+    torch.manual_seed(cfg.seed)
+    pcfg: PolicyConfig = cfg.policy  # type: ignore[assignment]
+
+    by_task = _find_robot_datasets(cfg)
+    tasks = list(by_task)
+    encoder, enc_cfg = _load_encoder(
+        cfg.encoder if (pcfg.needs_z_t or pcfg.goal_source == "prototype") else None
+    )
+    encoder_obs_key = enc_cfg.obs_key if enc_cfg is not None else None
+    if encoder is not None and pcfg.goal_source != "text" and enc_cfg.embed_dim != pcfg.goal_dim:
+        raise ValueError(
+            f"the encoder's embed_dim is {enc_cfg.embed_dim} but the policy's goal_dim is "
+            f"{pcfg.goal_dim}: set policy goal_dim={enc_cfg.embed_dim}."
+        )
+    table = _goal_table(cfg, tasks, encoder)
+    goal = _goal_transform(pcfg, table, cfg.seed)
+    frames = _prepare_frames(
+        cfg, by_task, encoder if pcfg.needs_z_t else None, encoder_obs_key, goal
+    )
+    all_frames = torch.cat(frames)
+    low_dim = [k for k in pcfg.obs_keys if k != "point_cloud"]
+    normalizer = ObsActionNormalizer().fit(all_frames, ["action", *low_dim])
+    history = list(pcfg.obs_keys) + (["z_t"] if pcfg.needs_z_t else [])
+    buffer = ChunkWindowBuffer(
+        frames,
+        obs_keys=history,
+        horizon=pcfg.horizon,
+        n_obs_steps=pcfg.n_obs_steps,
+        anchor_keys=("task_id", "z_goal"),
+        batch_size=cfg.batch_size,
+        seed=cfg.seed,
+    )
+    steps_per_epoch = math.ceil(len(buffer) / cfg.batch_size)
+    total_steps = steps_per_epoch * cfg.epochs
+
+    policy, loss_module = build_policy(pcfg, normalizer)
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    from diffusers.optimization import get_cosine_schedule_with_warmup
+
+    scheduler = get_cosine_schedule_with_warmup(optimizer, cfg.warmup_steps, total_steps)
+    ema = make_ema(policy, power=cfg.ema_power, max_decay=cfg.ema_max_decay) if cfg.ema else None
+
+    step, elapsed, evaluations, logger_state = 0, 0.0, [], None
+    if checkpoint_path is not None:
+        state = torch.load(checkpoint_path, weights_only=False)
+        _check_resumable(state["config"], cfg.to_dict(), checkpoint_path)
+        policy.load_state_dict(state["policy"])
+        if ema is not None:
+            ema.load_state_dict(state["ema"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        buffer.load_state_dict(state["buffer"])
+        torch.set_rng_state(state["torch_rng"])
+        step, elapsed = state["step"], state["seconds"]
+        evaluations, logger_state = state["evaluations"], state.get("logger")
+        torchrl_logger.info(f"Resuming Stage III from step {step} ({checkpoint_path})")
+    logger = (
+        get_logger(
+            cfg.logger,
+            logger_name=str(out / "logs"),
+            experiment_name="stage3",
+            state_dict=logger_state,
+        )
+        if cfg.logger
+        else None
+    )
+
+    def eval_policy() -> GoalConditionedChunkPolicy:
+        return ema.module if ema is not None else policy
+
+    def save_checkpoint() -> None:
+        atomic_torch_save(
+            {
+                "step": step,
+                "seconds": elapsed,
+                "policy": policy.state_dict(),
+                "ema": None if ema is None else ema.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(),
+                "buffer": buffer.state_dict(),
+                "torch_rng": torch.get_rng_state(),
+                "evaluations": evaluations,
+                "logger": logger.state_dict()
+                if logger is not None and hasattr(logger, "state_dict")
+                else None,
+                "config": cfg.to_dict(),
+            },
+            out / "checkpoint.pt",
+        )
+
+    def run_evaluation(epoch: int) -> None:
+        per_task = _evaluate_tasks(eval_policy(), cfg, tasks, encoder, encoder_obs_key, table)
+        successes = sum(r["successes"] for r in per_task.values())
+        episodes = sum(r["episodes"] for r in per_task.values())
+        record = {
+            "epoch": epoch,
+            "step": step,
+            "success_rate": successes / episodes,
+            "tasks": per_task,
+        }
+        evaluations.append(record)
+        if logger is not None:
+            logger.log_scalar("eval/success_rate", record["success_rate"], step=step)
+            for task, r in per_task.items():
+                logger.log_scalar(
+                    f"eval/success_rate/{task}", r["successes"] / r["episodes"], step=step
+                )
+        torchrl_logger.info(f"Stage III epoch {epoch}: success rate {record['success_rate']:.2f}")
+
+    budget = None if cfg.max_minutes is None else cfg.max_minutes * 60
+    bar = tqdm(
+        total=total_steps,
+        initial=step,
+        desc=f"Stage III ({pcfg.backbone}+{pcfg.goal})",
+        unit="step",
+        disable=not progress,
+    )
+    start = time.perf_counter() - elapsed
+    loss_keys = None
+    while step < total_steps and (budget is None or elapsed < budget):
+        policy.train()
+        metrics = loss_module(policy.loss_inputs(buffer.sample()))
+        loss_keys = loss_keys or [k for k in metrics.keys() if k.startswith("loss_")]
+        total = sum(metrics[k] for k in loss_keys)
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        optimizer.step()
+        scheduler.step()
+        if ema is not None:
+            ema.update_parameters(policy)
+        step += 1
+        elapsed = time.perf_counter() - start
+        bar.update(1)
+        if step % cfg.log_every == 0 or step == 1:
+            loss_value = float(total.detach())
+            bar.set_postfix(loss=f"{loss_value:.4f}")
+            if logger is not None:
+                logger.log_scalar("train/loss", loss_value, step=step)
+                logger.log_scalar("train/lr", scheduler.get_last_lr()[0], step=step)
+        if step % steps_per_epoch == 0:
+            epoch = step // steps_per_epoch
+            if cfg.eval_every and epoch % cfg.eval_every == 0:
+                run_evaluation(epoch)
+            if epoch % cfg.checkpoint_every == 0:
+                save_checkpoint()
+    bar.close()
+    epoch = step // steps_per_epoch
+    if cfg.eval_every and (not evaluations or evaluations[-1]["step"] != step):
+        run_evaluation(epoch)
+    save_checkpoint()
+    atomic_write_text(out / "evaluations.json", json.dumps(evaluations, indent=2))
+    policy_path = out / "policy.pt"
+    _save_policy_file(
+        policy_path,
+        eval_policy(),
+        cfg,
+        tasks,
+        encoder if pcfg.needs_z_t else None,
+        enc_cfg if pcfg.needs_z_t else None,
+        table,
+        {
+            "steps": step,
+            "epochs": epoch,
+            "train_seconds": round(elapsed, 1),
+            "evaluations": evaluations,
+        },
+    )
+    its = step / max(elapsed, 1e-9)
+    torchrl_logger.info(
+        f"Stage III: {step} steps in {elapsed:.0f} s ({its:.1f} it/s) -> {policy_path}"
+    )
+    return PolicyTrainingResult(
+        policy_path=policy_path,
+        steps=step,
+        epochs=epoch,
+        seconds=elapsed,
+        iterations_per_second=its,
+        evaluations=evaluations,
+    )
