@@ -425,3 +425,39 @@ def test_actor_runs_in_a_receding_horizon_rollout(kind):
         env.close()
     assert td["action"].shape == (2, 6, 1)
     assert td["action_chunk"].shape == (2, 6, H, 1)
+
+
+# ----------------------------------------------------------------------------- dispersive term
+
+
+def test_dispersive_loss_values():
+    from torchrl_core.objectives.meanflow import dispersive_loss
+
+    assert float(dispersive_loss(torch.ones(5, 3))) == pytest.approx(0.0, abs=1e-6)
+    h = torch.tensor([[0.0], [1.0]])
+    # log((2 * exp(0) + 2 * exp(-1 / 0.5)) / 4)
+    expected = torch.log((2 + 2 * torch.exp(torch.tensor(-2.0))) / 4)
+    assert float(dispersive_loss(h, 0.5)) == pytest.approx(float(expected), rel=1e-5)
+
+
+@pytest.mark.parametrize("jvp", ["func", "autograd"])
+def test_meanflow_dispersive_term_reads_the_unet_features(jvp):
+    from torchrl_core.modules import ConditionalUnet1D
+
+    torch.manual_seed(0)
+    net = ConditionalUnet1D(A, C, down_dims=(16, 32), num_time_inputs=2)
+    plain = MeanFlowLoss(net, H, A, jvp=jvp)
+    disp = MeanFlowLoss(net, H, A, jvp=jvp, dispersive_weight=0.5)
+    td = _batch()
+    torch.manual_seed(1)
+    a = plain(td)
+    torch.manual_seed(1)
+    b = disp(td)
+    # same MeanFlow term (the hook changes nothing), plus a finite dispersive term
+    assert torch.allclose(a["loss_meanflow"], b["loss_meanflow"], atol=1e-6)
+    assert torch.isfinite(b["loss_dispersive"]) and b["loss_dispersive"] <= 0
+    b["loss_dispersive"].backward()
+    grads = [p.grad for p in net.down.parameters() if p.grad is not None]
+    assert grads and any(g.abs().sum() > 0 for g in grads)
+    with pytest.raises(ValueError, match="not a submodule"):
+        MeanFlowLoss(net, H, A, dispersive_weight=0.5, dispersive_layer="nope")

@@ -416,6 +416,9 @@ def _add_train_policy(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--horizon", type=int, default=16, help="H, actions per chunk")
     p.add_argument("--n-obs-steps", type=int, default=2, help="T_o, observation steps")
     p.add_argument("--n-action-steps", type=int, default=8, help="actions executed per chunk")
+    p.add_argument(
+        "--dispersive-weight", type=float, default=0.0, help="MP1's dispersive term (mp1 only)"
+    )
     p.add_argument("--max-demos", type=int, default=None, help="robot demos per task (first N)")
     p.add_argument("--epochs", type=int, default=d["epochs"].default)
     p.add_argument("--minutes", type=float, default=None, help="wall-clock budget (stops earlier)")
@@ -450,6 +453,7 @@ def _cmd_train_policy(args: argparse.Namespace) -> int:
         n_obs_steps=args.n_obs_steps,
         n_action_steps=args.n_action_steps,
         num_points=args.num_points,
+        dispersive_weight=args.dispersive_weight,
     )
     if args.encoder and policy.goal != "text":
         from torchrl_core.modules import load_outcome_encoder

@@ -20,10 +20,37 @@ from torchrl_core._chunk import (
 )
 from torchrl_core.objectives._base import _check_reduction, _OutcomeLoss
 
-__all__ = ["MeanFlowLoss"]
+__all__ = ["MeanFlowLoss", "dispersive_loss"]
 
 _TIME_DISTRIBUTIONS = ("logit_normal", "uniform")
 _JVP_IMPLS = ("func", "autograd")
+
+
+def dispersive_loss(features: torch.Tensor, temperature: float = 0.5) -> torch.Tensor:
+    r"""The dispersive regulariser (InfoNCE-L2 without positives) that MP1 adds to MeanFlow.
+
+    .. math::
+
+        \mathcal{L}_{disp} = \log \frac{1}{N^2} \sum_{i, j}
+        \exp\left(-\frac{\lVert h_i - h_j \rVert^2}{D\, \tau}\right)
+
+    over the ``N`` rows of the flattened intermediate features ``h`` (``D`` values each; the
+    division by ``D`` keeps ``tau`` independent of the layer's size). Minimising it spreads the
+    representations of different samples apart.
+
+    Examples:
+        >>> import torch
+        >>> same = dispersive_loss(torch.ones(4, 8))
+        >>> spread = dispersive_loss(torch.eye(4, 8) * 10)
+        >>> float(same), bool(spread < same)
+        (0.0, True)
+    """
+    h = features.flatten(1)
+    sq = torch.cdist(h, h).pow(2) / h.shape[1]
+    n = h.shape[0]
+    return torch.logsumexp((-sq / temperature).flatten(), dim=0) - 2 * torch.log(
+        torch.tensor(float(n), dtype=h.dtype, device=h.device)
+    )
 
 
 class MeanFlowLoss(_OutcomeLoss):
@@ -69,8 +96,12 @@ class MeanFlowLoss(_OutcomeLoss):
     Padded steps are excluded from :math:`\Delta^2` and, before building :math:`z_t`, replaced by
     the nearest earlier valid step, so their content never reaches the network.
 
-    Not implemented: MP1's dispersive regulariser on intermediate UNet features (it needs the
-    net to return them) and MP1's "CFG" velocity mixing (``w = 2`` on a conditional-only model).
+    MP1's dispersive regulariser (:func:`dispersive_loss`) is optional: with
+    ``dispersive_weight > 0`` the output of the submodule ``dispersive_layer`` of the net (by
+    default the UNet's last middle block) is read during the prediction (returned as JVP
+    auxiliary output, so the JVP sees no side effect) and ``loss_dispersive`` is added.
+    Not implemented, on purpose: MP1's "CFG" velocity mixing (``w = 2``), which its authors'
+    code applies to a model trained without an unconditional branch, so it cannot be guidance.
 
     Args:
         net (nn.Module): ``net(sample [N, H, A], timestep [N, 2] = (r, t) float,
@@ -153,9 +184,26 @@ class MeanFlowLoss(_OutcomeLoss):
         adaptive_c: float = 1e-3,
         jvp: Literal["func", "autograd"] = "func",
         reduction: Literal["mean", "sum", "none"] = "mean",
+        dispersive_weight: float = 0.0,
+        dispersive_temperature: float = 0.5,
+        dispersive_layer: str = "mid.1",
     ) -> None:
         if int(horizon) < 1 or int(action_dim) < 1:
             raise ValueError(f"horizon and action_dim must be >= 1, got {horizon}, {action_dim}.")
+        if dispersive_weight < 0 or not dispersive_temperature > 0:
+            raise ValueError(
+                "dispersive_weight must be >= 0 and dispersive_temperature > 0, got "
+                f"{dispersive_weight!r}, {dispersive_temperature!r}."
+            )
+        if dispersive_weight > 0:
+            try:
+                net.get_submodule(dispersive_layer)
+            except AttributeError as err:
+                names = [n for n, _ in net.named_modules() if n][:12]
+                raise ValueError(
+                    f"dispersive_layer {dispersive_layer!r} is not a submodule of the net "
+                    f"(some of its submodules: {names})."
+                ) from err
         if not 0.0 <= flow_ratio <= 1.0:
             raise ValueError(f"flow_ratio must be in [0, 1], got {flow_ratio!r}.")
         if time_distribution not in _TIME_DISTRIBUTIONS:
@@ -182,7 +230,12 @@ class MeanFlowLoss(_OutcomeLoss):
         self.adaptive_c = float(adaptive_c)
         self.jvp = jvp
         self.reduction = _check_reduction(reduction)
-        self.out_keys = ["loss_meanflow", "meanflow_mse"]
+        self.dispersive_weight = float(dispersive_weight)
+        self.dispersive_temperature = float(dispersive_temperature)
+        self.dispersive_layer = dispersive_layer
+        self.out_keys = ["loss_meanflow", "meanflow_mse"] + (
+            ["loss_dispersive"] if self.dispersive_weight > 0 else []
+        )
 
     def _build_in_keys(self) -> list[NestedKey]:
         k = self.tensor_keys
@@ -222,6 +275,18 @@ class MeanFlowLoss(_OutcomeLoss):
         Returns:
             ``(u, u_tgt)``, both ``[N, H, A]``; ``u_tgt`` is detached.
         """
+        u, u_tgt, _ = self._predict(x, noise, r, t, condition)
+        return u, u_tgt
+
+    def _predict(
+        self,
+        x: torch.Tensor,
+        noise: torch.Tensor,
+        r: torch.Tensor,
+        t: torch.Tensor,
+        condition: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """:meth:`meanflow_target` plus the dispersive layer's features (or ``None``)."""
         view = (-1,) + (1,) * (x.ndim - 1)
         v = noise - x
         z = (1 - t).view(view) * x + t.view(view) * noise
@@ -231,16 +296,40 @@ class MeanFlowLoss(_OutcomeLoss):
         def u_fn(z_: torch.Tensor, rt_: torch.Tensor) -> torch.Tensor:
             return self.net(z_, rt_, condition)
 
+        features = None
         if self.jvp == "func":
-            u, dudt = torch.func.jvp(u_fn, (z, rt), (v, tangent_rt))
+            if self.dispersive_weight > 0:
+                u, dudt, features = torch.func.jvp(
+                    self._with_features(u_fn), (z, rt), (v, tangent_rt), has_aux=True
+                )
+            else:
+                u, dudt = torch.func.jvp(u_fn, (z, rt), (v, tangent_rt))
         else:
-            u = u_fn(z, rt)
+            if self.dispersive_weight > 0:
+                u, features = self._with_features(u_fn)(z, rt)
+            else:
+                u = u_fn(z, rt)
             with torch.enable_grad():
                 _, dudt = torch.autograd.functional.jvp(
                     u_fn, (z.detach(), rt.detach()), (v.detach(), tangent_rt)
                 )
         u_tgt = (v - (t - r).view(view) * dudt).detach()
-        return u, u_tgt
+        return u, u_tgt, features
+
+    def _with_features(self, u_fn):
+        """``u_fn`` that also returns the output of :attr:`dispersive_layer`."""
+        layer = self.net.get_submodule(self.dispersive_layer)
+
+        def wrapped(z_: torch.Tensor, rt_: torch.Tensor):
+            seen: list[torch.Tensor] = []
+            handle = layer.register_forward_hook(lambda _m, _i, out: seen.append(out))
+            try:
+                out = u_fn(z_, rt_)
+            finally:
+                handle.remove()
+            return out, seen[-1]
+
+        return wrapped
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -271,7 +360,7 @@ class MeanFlowLoss(_OutcomeLoss):
         n = x.shape[0]
         noise = torch.randn_like(x)
         r, t = self.sample_times(n, device=x.device, dtype=x.dtype)
-        u, u_tgt = self.meanflow_target(x, noise, r, t, cond)
+        u, u_tgt, features = self._predict(x, noise, r, t, cond)
         if u.shape != x.shape:
             raise ValueError(
                 f"{name}: the net returned shape {tuple(u.shape)}, expected {tuple(x.shape)}."
@@ -285,6 +374,9 @@ class MeanFlowLoss(_OutcomeLoss):
             loss = rows.sum()
         else:
             loss = rows.reshape(batch)
-        return TensorDict(
-            {"loss_meanflow": loss, "meanflow_mse": delta_sq.detach().mean()}, batch_size=[]
-        )
+        out = {"loss_meanflow": loss, "meanflow_mse": delta_sq.detach().mean()}
+        if self.dispersive_weight > 0:
+            out["loss_dispersive"] = self.dispersive_weight * dispersive_loss(
+                features, self.dispersive_temperature
+            )
+        return TensorDict(out, batch_size=[])

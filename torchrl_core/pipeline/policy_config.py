@@ -106,6 +106,7 @@ class PolicyConfig:
         state_dim, agent_pos_dim: sizes of the low-dimensional observations.
         goal_dim: size of ``z_t`` / ``z_goal`` (the outcome encoder's ``embed_dim``; 384 for text).
         num_inference_steps: DDIM steps (dp3) or MeanFlow steps (mp1).
+        dispersive_weight: weight of MP1's dispersive regulariser (mp1 only; 0 disables it).
         overrides: explicit model sizes that replace the preset's (keys of :data:`POLICY_PRESETS`).
     """
 
@@ -122,6 +123,7 @@ class PolicyConfig:
     agent_pos_dim: int = 9
     goal_dim: int = 64
     num_inference_steps: int | None = None
+    dispersive_weight: float = 0.0
     overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -143,6 +145,11 @@ class PolicyConfig:
             raise ValueError(
                 f"unknown model-size override(s) {sorted(unknown)}; accepted: "
                 f"{sorted(POLICY_PRESETS['cpu'])}."
+            )
+        if self.dispersive_weight < 0 or (self.dispersive_weight and self.backbone != "mp1"):
+            raise ValueError(
+                f"dispersive_weight must be >= 0 and is an mp1 option, got "
+                f"{self.dispersive_weight!r} with backbone {self.backbone!r}."
             )
         if self.goal == "text":
             self.goal_dim = _TEXT_DIM
@@ -239,7 +246,9 @@ def build_policy(
         loss: nn.Module = DiffusionChunkLoss(net, cfg.horizon, cfg.action_dim)
         actor = DiffusionChunkActor.from_loss(loss, num_inference_steps=cfg.num_inference_steps)
     else:
-        loss = MeanFlowLoss(net, cfg.horizon, cfg.action_dim)
+        loss = MeanFlowLoss(
+            net, cfg.horizon, cfg.action_dim, dispersive_weight=cfg.dispersive_weight
+        )
         actor = MeanFlowChunkActor.from_loss(loss, num_steps=cfg.num_inference_steps)
     policy = GoalConditionedChunkPolicy(
         obs_encoder,
