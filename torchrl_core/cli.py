@@ -22,6 +22,8 @@ Subcommands:
   train-policy
              Stage III: train a DP3- or MP1-style chunk policy (plain, +TEXT, +CORE, ablations)
   evaluate   success rate of a trained policy on evaluation seeds disjoint from every demo
+  study      run a study (tasks x methods x seeds x settings), resumable, with a report
+  quickstart the whole pipeline on a small embedded setting (~10 min on 2 CPU cores)
   info       describe a demonstration dataset (or every dataset under a folder)
   tasks      list the 50 Meta-World v3 tasks, their difficulty group and instruction
 
@@ -548,6 +550,77 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_study(sub: argparse._SubParsersAction) -> None:
+    from torchrl_core.pipeline.study import SHIPPED_STUDIES
+
+    p = sub.add_parser(
+        "study",
+        help="run a study and write its report",
+        description=(
+            "Run every cell (setting x method x task set x seed) of a study: demos, Stage I, "
+            "Stage II (shared between the cells that use them), Stage III and the final "
+            "evaluation. Finished cells are skipped on a rerun, so an interrupted study resumes. "
+            "Writes OUT/report/report.md (both protocols' tables), results.json and "
+            f"training_curves.png. Shipped configs: {', '.join(SHIPPED_STUDIES)}."
+        ),
+    )
+    p.add_argument("--config", required=True, help="a shipped config name or a JSON file")
+    p.add_argument("--out", default=None, help="study folder (default: runs/<config name>)")
+    p.add_argument("--max-cells", type=int, default=None, help="stop after this many cells")
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    p.set_defaults(func=_cmd_study)
+
+
+def _print_study(result: dict) -> None:
+    from torchrl_core.pipeline.results import markdown_tables, summarise
+
+    summary = summarise(result["cells"])
+    print(markdown_tables(summary, protocol="final"))
+    print(
+        f"cells {result['done']}/{result['total']}; seconds by stage: "
+        + ", ".join(f"{k} {v:.0f}" for k, v in result["seconds"].items())
+    )
+    print(f"report       -> {result['report']['report']}")
+
+
+def _cmd_study(args: argparse.Namespace) -> int:
+    from torchrl_core.pipeline.study import load_study_config, run_study
+
+    cfg = load_study_config(args.config)
+    out = args.out or os.path.join("runs", cfg.name)
+    result = run_study(cfg, out, progress=not args.no_progress, max_cells=args.max_cells)
+    _print_study(result)
+    return 0
+
+
+def _add_quickstart(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "quickstart",
+        help="the whole pipeline on a small embedded setting",
+        description=(
+            "Demos for three Meta-World tasks, Stage I, Stage II, and three MP1-style policies "
+            "(the backbone alone, +TEXT and +CORE), each evaluated on episodes disjoint from the "
+            "demos; prints the success table and writes a report folder (markdown, PNG, JSON). "
+            "About 10 minutes on 2 CPU cores, no download, no GPU. Rerunning resumes."
+        ),
+    )
+    p.add_argument("--out", default="runs/quickstart", help="output folder")
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    p.set_defaults(func=_cmd_quickstart)
+
+
+def _cmd_quickstart(args: argparse.Namespace) -> int:
+    import time
+
+    from torchrl_core.pipeline.study import load_study_config, run_study
+
+    start = time.perf_counter()
+    result = run_study(load_study_config("quickstart"), args.out, progress=not args.no_progress)
+    _print_study(result)
+    print(f"quickstart wall time {time.perf_counter() - start:.0f} s")
+    return 0
+
+
 def _add_info(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "info",
@@ -619,6 +692,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_build_prototypes(sub)
     _add_train_policy(sub)
     _add_evaluate(sub)
+    _add_study(sub)
+    _add_quickstart(sub)
     _add_info(sub)
     _add_tasks(sub)
     return parser

@@ -1,0 +1,128 @@
+"""The study runner on a tiny setting: end to end, resume after a kill, config checks."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from torchrl_core.cli import main as cli_main
+from torchrl_core.pipeline.study import (
+    SHIPPED_STUDIES,
+    StudyConfig,
+    load_study_config,
+    parse_method,
+    run_study,
+    study_cells,
+)
+
+TINY = {
+    "name": "tiny",
+    "description": "tiny test study",
+    "tasks": ["reach"],
+    "methods": ["mp1", "mp1+core"],
+    "seeds": [0],
+    "obs": "state",
+    "demos": {"robot": 2, "action_free": 4, "failed": 2, "max_episode_steps": 150},
+    "stage1": {"max_steps": 10, "batch_size": 8, "num_negatives": 4, "eval_fraction": 0.0},
+    "stage2": {"num_clusters": 2, "top_k": 1},
+    "stage3": {
+        "epochs": 1,
+        "batch_size": 16,
+        "eval_every": 1,
+        "eval_episodes": 2,
+        "eval_envs": 2,
+        "eval_max_steps": 10,
+        "policy": {"horizon": 8, "n_action_steps": 4, "overrides": {"down_dims": [16, 32]}},
+    },
+    "final_episodes": 2,
+    "final_envs": 2,
+}
+
+
+def _result_files(out):
+    return sorted((out / "cells").rglob("result.json"))
+
+
+def test_parse_method_and_config_errors(tmp_path):
+    assert parse_method("dp3+text") == ("dp3", "text")
+    with pytest.raises(ValueError, match=r"unknown method 'dp3\+lang'"):
+        parse_method("dp3+lang")
+    with pytest.raises(ValueError, match="unknown demo setting"):
+        StudyConfig(**(TINY | {"demos": {"robots": 3}}))
+    with pytest.raises(ValueError, match="not in the study's methods"):
+        StudyConfig(**(TINY | {"settings": [{"name": "a", "methods": ["dp3"]}]}))
+    with pytest.raises(FileNotFoundError, match="quickstart"):
+        load_study_config(tmp_path / "missing.json")
+    groups = StudyConfig(**(TINY | {"tasks": ["very_hard", "reach"]}))
+    assert len(groups.tasks) == 6 and groups.tasks[-1] == "reach-v3"
+
+
+def test_shipped_configs_load_and_expand():
+    sizes = {name: len(study_cells(load_study_config(name))) for name in SHIPPED_STUDIES}
+    assert sizes["quickstart"] == 3  # one multi-task policy per method
+    assert sizes["cpu"] == 6 * 3  # 6 methods x 3 seeds, multi-task
+    cfg = load_study_config("ablation_losses")
+    methods = [c.report_method(len(cfg.settings)) for c in study_cells(cfg)]
+    assert "mp1+core [w/o L_ttg]" in methods and "mp1+random_goal" in methods
+    # the paper's numbers are keyed by the same method labels as our cells
+    for name in SHIPPED_STUDIES:
+        cfg = load_study_config(name)
+        labels = {c.report_method(len(cfg.settings)) for c in study_cells(cfg)}
+        assert set(cfg.paper_reference or {}) <= labels, name
+
+
+def test_study_end_to_end_resume_and_kill(tmp_path, monkeypatch):
+    cfg = StudyConfig(**TINY)
+    out = tmp_path / "study"
+    # a "kill" in the middle of the second cell's final evaluation
+    from torchrl_core.pipeline.policy_training import PolicyBundle
+
+    real_evaluate = PolicyBundle.evaluate
+    calls = {"n": 0}
+
+    def flaky(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real_evaluate(self, *args, **kwargs)
+
+    monkeypatch.setattr(PolicyBundle, "evaluate", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        run_study(cfg, out, progress=False)
+    monkeypatch.setattr(PolicyBundle, "evaluate", real_evaluate)
+    first = _result_files(out)
+    assert len(first) == 1  # the finished cell only; nothing half-written for the other
+    mtime = first[0].stat().st_mtime_ns
+    killed_run = out / "cells" / "default" / "mp1+core" / "reach-v3" / "seed0" / "run"
+    assert (killed_run / "policy.pt").is_file()
+
+    result = run_study(cfg, out, progress=False)
+    assert result["done"] == 2 and len(result["cells"]) == 2
+    assert first[0].stat().st_mtime_ns == mtime  # the finished cell was not redone
+    record = json.loads(_result_files(out)[0].read_text())
+    assert set(record["seconds"]) >= {"demos", "stage3", "evaluation"}
+    methods = {c.method for c in result["cells"]}
+    assert methods == {"mp1", "mp1+core"}
+    for cell in result["cells"]:
+        assert cell.final["episodes"] == 2 and len(cell.evaluations) == 1
+    report = (out / "report" / "report.md").read_text()
+    assert "mp1+core" in report and "tiny test study" in report
+    assert (out / "report" / "training_curves.png").stat().st_size > 5_000
+    # the encoder and the prototypes are shared: one of each
+    assert len(list((out / "encoders").rglob("encoder.pt"))) == 1
+    assert len(list((out / "prototypes").glob("*.pt"))) == 1
+
+    with pytest.raises(ValueError, match="another config"):
+        run_study(StudyConfig(**(TINY | {"seeds": [1]})), out, progress=False)
+
+
+def test_cli_study(tmp_path, capsys):
+    config = tmp_path / "tiny.json"
+    config.write_text(json.dumps(TINY | {"methods": ["mp1"]}))
+    out = tmp_path / "cli"
+    assert cli_main(["study", "--config", str(config), "--out", str(out), "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert "mp1" in text and "report" in text and "cells 1/1" in text
+    assert cli_main(["study", "--config", "nope", "--out", str(out)]) == 2
+    assert "no study config" in capsys.readouterr().err

@@ -1,0 +1,551 @@
+"""The study runner: tasks x methods x seeds x settings, from demos to a success table.
+
+A study is a JSON config (:class:`StudyConfig`; shipped ones in ``torchrl_core/configs``). Every
+cell (setting, method, task, seed) trains one Stage-III policy and evaluates its final EMA
+checkpoint on ``final_episodes`` evaluation episodes; the periodic evaluations during training
+give the DP3/MP1 protocol. What cells share is built once and reused:
+
+* demos, per demo settings: ``OUT/demos/<key>/<task>/<kind>``;
+* the Stage-I encoder, per (demo settings, Stage-I settings, seed), trained on the action-free
+  and failed demos of all the study's tasks: ``OUT/encoders/<key>/seed<k>/encoder.pt``;
+* the Stage-II prototype bank, per (encoder, Stage-II settings): ``OUT/prototypes/<key>.pt``.
+
+Everything is resumable: a finished cell has ``result.json`` (written atomically, last) and is
+skipped on a rerun; an interrupted cell resumes from its checkpoint; finished demos, encoders
+and banks are kept. Methods are ``<backbone>`` or ``<backbone>+<goal>`` (``dp3``, ``mp1+core``,
+``dp3+text``, ``mp1+no_z_t``...; goals in :data:`~torchrl_core.pipeline.GOAL_METHODS`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import torch
+from torchrl import torchrl_logger
+from tqdm.auto import tqdm
+
+from torchrl_core._io import atomic_write_text
+from torchrl_core.data import DemonstratorConfig, ObservationConfig, generate_task_datasets
+from torchrl_core.envs.tasks import TASK_GROUPS, resolve_task_name
+from torchrl_core.pipeline.policy_config import BACKBONE_NAMES, GOAL_METHODS, PolicyConfig
+from torchrl_core.pipeline.results import CellResult, write_report
+
+__all__ = [
+    "SHIPPED_STUDIES",
+    "StudyCell",
+    "StudyConfig",
+    "StudySetting",
+    "load_study_config",
+    "parse_method",
+    "run_study",
+]
+
+#: the shipped study configs (``torchrl_core/configs/<name>.json``).
+SHIPPED_STUDIES = (
+    "quickstart",
+    "cpu",
+    "paper",
+    "ablation_losses",
+    "ablation_prototypes",
+    "ablation_num_demos",
+    "ablation_encoder",
+    "ablation_source",
+)
+
+_DEMO_DEFAULTS: dict[str, Any] = {
+    "robot": 10,
+    "action_free": 50,
+    "failed": 10,
+    "action_free_demonstrator": "expert",
+    "action_free_remove_robot": False,
+    "max_episode_steps": 300,
+}
+_STAGE2_DEFAULTS: dict[str, Any] = {"method": "topk", "num_clusters": 8, "top_k": 3}
+
+
+def parse_method(method: str) -> tuple[str, str]:
+    """``"mp1+core"`` -> ``("mp1", "core")``; ``"dp3"`` -> ``("dp3", "none")``.
+
+    Examples:
+        >>> parse_method("mp1+core"), parse_method("dp3")
+        (('mp1', 'core'), ('dp3', 'none'))
+    """
+    backbone, _, goal = method.partition("+")
+    goal = goal or "none"
+    if backbone not in BACKBONE_NAMES or goal not in GOAL_METHODS:
+        raise ValueError(
+            f"unknown method {method!r}: expected <backbone>[+<goal>] with backbone in "
+            f"{list(BACKBONE_NAMES)} and goal in {list(GOAL_METHODS)} (e.g. 'dp3+core')."
+        )
+    return backbone, goal
+
+
+@dataclass
+class StudySetting:
+    """A named variation of the study's settings (an ablation row).
+
+    Attributes:
+        name: the setting's name (a folder name).
+        demos: overrides of :attr:`StudyConfig.demos`.
+        stage1: overrides of :attr:`StudyConfig.stage1`; ``{"untrained": true}`` uses a frozen
+            randomly initialised encoder (the "generic encoder" ablation).
+        stage2: overrides of :attr:`StudyConfig.stage2`.
+        stage3: overrides of :attr:`StudyConfig.stage3`.
+        label: how the setting is named in the report (default: ``name``).
+        methods: run only these of the study's methods in this setting (default: all).
+    """
+
+    name: str = "default"
+    demos: dict[str, Any] = field(default_factory=dict)
+    stage1: dict[str, Any] = field(default_factory=dict)
+    stage2: dict[str, Any] = field(default_factory=dict)
+    stage3: dict[str, Any] = field(default_factory=dict)
+    label: str | None = None
+    methods: list[str] | None = None
+
+
+@dataclass
+class StudyConfig:
+    """A study: tasks x methods x seeds x settings.
+
+    Attributes:
+        name: the study's name.
+        description: what it reproduces and at which scale.
+        tasks: Meta-World tasks or groups (``easy``, ``medium``, ``hard``, ``very_hard``).
+        methods: ``<backbone>[+<goal>]`` (see :func:`parse_method`).
+        seeds: training seeds (Stage I and III).
+        obs: ``"state"`` or ``"point_cloud"`` (demos, encoder and policy).
+        num_points: points per stored cloud (point_cloud).
+        demos: demo counts and sources (``robot``, ``action_free``, ``failed``,
+            ``action_free_demonstrator``, ``action_free_remove_robot``, ``max_episode_steps``).
+        stage1: :class:`~torchrl_core.pipeline.OutcomeTrainingConfig` fields.
+        stage2: prototype-bank settings (``method``, ``num_clusters``, ``top_k``).
+        stage3: :class:`~torchrl_core.pipeline.policy_training.PolicyTrainingConfig` fields, with
+            the architecture under ``"policy"`` (:class:`~torchrl_core.pipeline.PolicyConfig`).
+        final_episodes: episodes of the final-checkpoint evaluation, per task.
+        final_envs: envs stepped together in the final evaluation.
+        multi_task: one policy over all tasks per (method, seed) instead of one per task.
+        settings: the ablation rows (default: one ``default`` setting).
+        paper_reference: the paper's reported numbers ``{method: {group_or_task: percent}}``.
+    """
+
+    name: str
+    tasks: list[str]
+    methods: list[str]
+    description: str = ""
+    seeds: list[int] = field(default_factory=lambda: [0])
+    obs: str = "state"
+    num_points: int = 512
+    demos: dict[str, Any] = field(default_factory=dict)
+    stage1: dict[str, Any] = field(default_factory=dict)
+    stage2: dict[str, Any] = field(default_factory=dict)
+    stage3: dict[str, Any] = field(default_factory=dict)
+    final_episodes: int = 100
+    final_envs: int = 4
+    multi_task: bool = False
+    settings: list[StudySetting] = field(default_factory=lambda: [StudySetting()])
+    paper_reference: dict[str, dict[str, float]] | None = None
+
+    def __post_init__(self) -> None:
+        tasks: list[str] = []
+        for name in self.tasks:
+            group = TASK_GROUPS.get(str(name).lower().replace("-", "_"))
+            tasks += list(group) if group else [resolve_task_name(name)]
+        self.tasks = list(dict.fromkeys(tasks))
+        if not self.tasks or not self.methods or not self.seeds:
+            raise ValueError("a study needs at least one task, one method and one seed.")
+        for method in self.methods:
+            parse_method(method)
+        if self.obs not in ("state", "point_cloud"):
+            raise ValueError(
+                f"unknown obs {self.obs!r}; accepted values: ['state', 'point_cloud']."
+            )
+        self.settings = [
+            s if isinstance(s, StudySetting) else StudySetting(**s) for s in self.settings
+        ]
+        for s in self.settings:
+            extra = set(s.methods or []) - set(self.methods)
+            if extra:
+                raise ValueError(
+                    f"setting {s.name!r} lists methods {sorted(extra)} that are not in the "
+                    f"study's methods {self.methods}."
+                )
+        names = [s.name for s in self.settings]
+        if len(set(names)) != len(names):
+            raise ValueError(f"setting names must be unique, got {names}.")
+        unknown = set(self.demos) - set(_DEMO_DEFAULTS)
+        for s in self.settings:
+            unknown |= set(s.demos) - set(_DEMO_DEFAULTS)
+        if unknown:
+            raise ValueError(
+                f"unknown demo setting(s) {sorted(unknown)}; accepted: {sorted(_DEMO_DEFAULTS)}."
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def load_study_config(name_or_path: str | Path) -> StudyConfig:
+    """A shipped study (:data:`SHIPPED_STUDIES`) by name, or a JSON file.
+
+    Examples:
+        >>> cfg = load_study_config("quickstart")
+        >>> cfg.name, cfg.methods[:1]
+        ('quickstart', ['mp1'])
+    """
+    path = Path(name_or_path)
+    if str(name_or_path) in SHIPPED_STUDIES:
+        text = resources.files("torchrl_core.configs").joinpath(f"{name_or_path}.json").read_text()
+    elif path.is_file():
+        text = path.read_text()
+    else:
+        raise FileNotFoundError(
+            f"no study config {str(name_or_path)!r}: give a JSON file or one of {list(SHIPPED_STUDIES)}."
+        )
+    data = json.loads(text)
+    data.pop("$comment", None)
+    try:
+        return StudyConfig(**data)
+    except TypeError as err:
+        raise ValueError(f"bad study config {name_or_path}: {err}") from err
+
+
+def _key(*parts: Any) -> str:
+    """A short, stable hash of JSON-able settings (folder names of shared artefacts)."""
+    text = json.dumps(parts, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:10]
+
+
+@dataclass
+class StudyCell:
+    """One (setting, method, task(s), seed) of a study."""
+
+    setting: StudySetting
+    method: str
+    tasks: list[str]
+    seed: int
+
+    @property
+    def folder(self) -> str:
+        where = self.tasks[0] if len(self.tasks) == 1 else "multitask"
+        return f"{self.setting.name}/{self.method}/{where}/seed{self.seed}"
+
+    def report_method(self, n_settings: int) -> str:
+        """The method's name in tables: ``"mp1+core [w/o L_ttg]"`` for a non-default setting."""
+        plain = n_settings == 1 or (self.setting.name == "default" and not self.setting.label)
+        return (
+            self.method if plain else f"{self.method} [{self.setting.label or self.setting.name}]"
+        )
+
+
+def study_cells(cfg: StudyConfig) -> list[StudyCell]:
+    """The cells of a study, in run order (settings, seeds, task sets, methods)."""
+    task_sets = [cfg.tasks] if cfg.multi_task else [[t] for t in cfg.tasks]
+    return [
+        StudyCell(setting, method, tasks, seed)
+        for setting in cfg.settings
+        for seed in cfg.seeds
+        for tasks in task_sets
+        for method in cfg.methods
+        if setting.methods is None or method in setting.methods
+    ]
+
+
+class _Runner:
+    """Builds (or finds) the shared artefacts and runs cells."""
+
+    def __init__(self, cfg: StudyConfig, out: Path, progress: bool) -> None:
+        self.cfg, self.out, self.progress = cfg, out, progress
+        self.timings: dict[str, float] = {}
+
+    # --------------------------------------------------------------- demos
+    def demo_settings(self, setting: StudySetting) -> dict[str, Any]:
+        return {**_DEMO_DEFAULTS, **self.cfg.demos, **setting.demos}
+
+    def demos(self, setting: StudySetting) -> tuple[Path, float]:
+        d = self.demo_settings(setting)
+        obs = ("state",) if self.cfg.obs == "state" else ("point_cloud", "agent_pos", "state")
+        root = self.out / "demos" / _key(d, obs, self.cfg.num_points)
+        start = time.perf_counter()
+        observation = ObservationConfig(obs=obs, num_points=self.cfg.num_points)
+        visual = ObservationConfig(
+            obs=obs, num_points=self.cfg.num_points, remove_robot=d["action_free_remove_robot"]
+        )
+        counts = {k: int(d[k]) for k in ("robot", "action_free", "failed")}
+        for task in self.cfg.tasks:
+            generate_task_datasets(
+                task,
+                root,
+                counts,
+                observation=observation,
+                action_free_observation=visual,
+                demonstrators={
+                    "action_free": DemonstratorConfig(kind=d["action_free_demonstrator"])
+                },
+                max_episode_steps=int(d["max_episode_steps"]),
+                workers=2,
+                resume=True,
+                progress=self.progress,
+            )
+        return root, time.perf_counter() - start
+
+    # --------------------------------------------------------------- Stage I
+    def stage1_settings(self, setting: StudySetting, seed: int) -> dict[str, Any]:
+        base = (
+            {"preset": "state", "obs_key": "state"}
+            if self.cfg.obs == "state"
+            else {"preset": "cpu", "obs_key": "point_cloud", "num_points": 128}
+        )
+        return {**base, **self.cfg.stage1, **setting.stage1, "seed": seed}
+
+    def encoder(self, setting: StudySetting, seed: int, demos: Path) -> tuple[Path, float]:
+        from torchrl_core.pipeline.outcome_training import (
+            OutcomeTrainingConfig,
+            train_outcome_encoder,
+        )
+
+        s1 = self.stage1_settings(setting, seed)
+        folder = self.out / "encoders" / _key(demos.name, s1) / f"seed{seed}"
+        path = folder / "encoder.pt"
+        if path.is_file():
+            return path, 0.0
+        start = time.perf_counter()
+        s1 = dict(s1)
+        if s1.pop("untrained", False):
+            self._untrained_encoder(s1, demos, path)
+        else:
+            cfg = OutcomeTrainingConfig(
+                data=[str(demos)], out=str(folder), tasks=self.cfg.tasks, **s1
+            )
+            train_outcome_encoder(
+                cfg,
+                resume=(folder / "checkpoint.pt").is_file(),
+                overwrite=True,
+                progress=self.progress,
+            )
+        return path, time.perf_counter() - start
+
+    def _untrained_encoder(self, s1: dict[str, Any], demos: Path, path: Path) -> None:
+        """A frozen, randomly initialised encoder of the same architecture (Figure 6)."""
+        from torchrl_core.modules import save_outcome_encoder
+        from torchrl_core.pipeline.outcome_training import OutcomeTrainingConfig
+
+        cfg = OutcomeTrainingConfig(
+            data=[str(demos)], out=str(path.parent), tasks=self.cfg.tasks, **s1
+        )
+        in_dim = 18 if cfg.obs_key == "state" else 3
+        enc_cfg = cfg.encoder_config(in_dim=in_dim)
+        torch.manual_seed(cfg.seed)
+        encoder = enc_cfg.build_encoder()
+        save_outcome_encoder(
+            path, encoder, enc_cfg, extra={"stage1": asdict(cfg), "untrained": True}
+        )
+
+    # --------------------------------------------------------------- Stage II
+    def prototypes(self, setting: StudySetting, encoder: Path, demos: Path) -> tuple[Path, float]:
+        from torchrl_core.modules import load_outcome_encoder
+        from torchrl_core.prototypes import GoalPrototypeBank
+
+        s2 = {**_STAGE2_DEFAULTS, **self.cfg.stage2, **setting.stage2}
+        path = self.out / "prototypes" / f"{_key(str(encoder), s2)}.pt"
+        if path.is_file():
+            return path, 0.0
+        start = time.perf_counter()
+        model, _, extra = load_outcome_encoder(encoder)
+        model.eval().requires_grad_(False)
+        stage1 = extra.get("stage1") or {}
+        bank = GoalPrototypeBank.build(
+            model,
+            demos,
+            obs_key=stage1.get("obs_key", "state"),
+            num_points=stage1.get("num_points"),
+            tasks=self.cfg.tasks,
+            encoder_path=encoder,
+            seed=int(stage1.get("seed", 0)),
+            **s2,
+        )
+        bank.save(path, overwrite=True)
+        return path, time.perf_counter() - start
+
+    # --------------------------------------------------------------- Stage III + evaluation
+    def run_cell(self, cell: StudyCell) -> list[CellResult]:
+        from torchrl_core.modules import load_outcome_encoder
+        from torchrl_core.pipeline.policy_training import (
+            PolicyTrainingConfig,
+            load_policy,
+            train_policy,
+        )
+
+        folder = self.out / "cells" / cell.folder
+        result_file = folder / "result.json"
+        if result_file.is_file():
+            return [CellResult.from_dict(r) for r in json.loads(result_file.read_text())["cells"]]
+        timings: dict[str, float] = {}
+        backbone, goal = parse_method(cell.method)
+        demos, timings["demos"] = self.demos(cell.setting)
+        encoder = prototypes = None
+        needs = PolicyConfig(goal=goal)
+        if needs.needs_z_t or needs.goal_source == "prototype":
+            encoder, timings["stage1"] = self.encoder(cell.setting, cell.seed, demos)
+            if needs.goal_source == "prototype":
+                prototypes, timings["stage2"] = self.prototypes(cell.setting, encoder, demos)
+        s3 = {**self.cfg.stage3, **cell.setting.stage3}
+        policy_kw = {"obs": self.cfg.obs, **s3.pop("policy", {})}
+        policy_kw.setdefault("num_points", 128 if self.cfg.obs == "point_cloud" else 512)
+        pcfg = PolicyConfig(backbone=backbone, goal=goal, **policy_kw)
+        if encoder is not None and goal != "text":
+            pcfg.goal_dim = load_outcome_encoder(encoder)[1].embed_dim
+        train_cfg = PolicyTrainingConfig(
+            data=[str(demos)],
+            out=str(folder / "run"),
+            tasks=cell.tasks,
+            policy=pcfg,
+            encoder=None if encoder is None else str(encoder),
+            prototypes=None if prototypes is None else str(prototypes),
+            seed=cell.seed,
+            **s3,
+        )
+        start = time.perf_counter()
+        run_dir = folder / "run"
+        trained = train_policy(
+            train_cfg,
+            resume=(run_dir / "checkpoint.pt").is_file(),
+            overwrite=True,
+            progress=self.progress,
+        )
+        timings["stage3"] = time.perf_counter() - start
+        bundle = load_policy(trained.policy_path)
+        start = time.perf_counter()
+        cells = []
+        for task in bundle.tasks:
+            final = bundle.evaluate(
+                task,
+                self.cfg.final_episodes,
+                num_envs=self.cfg.final_envs,
+                max_steps=train_cfg.eval_max_steps,
+                noise_seed=cell.seed,
+            )
+            evaluations = [{"step": e["step"], **e["tasks"][task]} for e in trained.evaluations]
+            cells.append(
+                CellResult(
+                    task=task,
+                    method=cell.report_method(len(self.cfg.settings)),
+                    seed=cell.seed,
+                    evaluations=evaluations,
+                    final={"successes": final.successes, "episodes": final.episodes},
+                )
+            )
+        timings["evaluation"] = time.perf_counter() - start
+        atomic_write_text(
+            result_file,
+            json.dumps(
+                {
+                    "cell": {
+                        "setting": cell.setting.name,
+                        "method": cell.method,
+                        "tasks": cell.tasks,
+                        "seed": cell.seed,
+                    },
+                    "cells": [c.to_dict() for c in cells],
+                    "seconds": {k: round(v, 1) for k, v in timings.items()},
+                    "train_iterations_per_second": round(trained.iterations_per_second, 2),
+                },
+                indent=2,
+            ),
+        )
+        return cells
+
+
+def run_study(
+    cfg: StudyConfig,
+    out: str | Path,
+    *,
+    progress: bool = True,
+    max_cells: int | None = None,
+) -> dict[str, Any]:
+    """Runs (or resumes) every cell of ``cfg`` under ``out`` and writes the report.
+
+    Args:
+        cfg: the study.
+        out: its folder (``config.json``, ``demos/``, ``encoders/``, ``prototypes/``,
+            ``cells/``, ``report/``).
+        progress: show progress bars (cells, with an ETA, and each stage).
+        max_cells: stop after this many cells (the finished ones count); ``None``: all.
+
+    Returns:
+        ``{"cells": [CellResult...], "report": {name: path}, "seconds": {...}, "done": n,
+        "total": n}``.
+
+    Examples:
+        >>> out = run_study(load_study_config("quickstart"), "runs/quickstart")  # doctest: +SKIP
+        >>> print(open(out["report"]["report"]).read())  # doctest: +SKIP
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    config_file = out / "config.json"
+    wanted = cfg.to_dict()
+    if config_file.is_file():
+        saved = json.loads(config_file.read_text())
+        if saved != json.loads(json.dumps(wanted)):
+            raise ValueError(
+                f"{out} holds a study with another config; use another folder (or delete it)."
+            )
+    else:
+        atomic_write_text(config_file, json.dumps(wanted, indent=2))
+    runner = _Runner(cfg, out, progress)
+    cells = study_cells(cfg)
+    todo = cells if max_cells is None else cells[:max_cells]
+    results: list[CellResult] = []
+    seconds: dict[str, float] = {}
+    start = time.perf_counter()
+    bar = tqdm(total=len(todo), desc=f"study {cfg.name}", unit="cell", disable=not progress)
+    for cell in todo:
+        bar.set_postfix_str(cell.folder)
+        results += runner.run_cell(cell)
+        record = json.loads((out / "cells" / cell.folder / "result.json").read_text())
+        for stage, s in record["seconds"].items():
+            seconds[stage] = seconds.get(stage, 0.0) + s
+        bar.update(1)
+    bar.close()
+    report = write_report(
+        results,
+        out / "report",
+        title=f"Study {cfg.name!r}",
+        paper_reference=cfg.paper_reference,
+        extra_markdown=_report_header(
+            cfg, len(todo), len(cells), seconds, time.perf_counter() - start
+        ),
+    )
+    torchrl_logger.info(f"study {cfg.name}: {len(todo)}/{len(cells)} cells -> {report['report']}")
+    return {
+        "cells": results,
+        "report": report,
+        "seconds": seconds,
+        "done": len(todo),
+        "total": len(cells),
+    }
+
+
+def _report_header(
+    cfg: StudyConfig, done: int, total: int, seconds: dict[str, float], wall: float
+) -> str:
+    import platform
+
+    lines = [
+        f"{cfg.description}",
+        "",
+        f"- cells: {done} of {total}; tasks: {', '.join(cfg.tasks)}; methods: "
+        f"{', '.join(cfg.methods)}; seeds: {cfg.seeds}; observation: {cfg.obs}",
+        f"- machine: {platform.machine()}, {torch.get_num_threads()} torch threads, "
+        f"{platform.python_implementation()} {platform.python_version()}, torch {torch.__version__}",
+        f"- wall time of this invocation: {wall:.0f} s (cells already finished are read, not rerun)",
+        "- time by stage over the cells' own runs (s): "
+        + ", ".join(f"{k} {v:.0f}" for k, v in seconds.items()),
+    ]
+    return "\n".join(lines)
