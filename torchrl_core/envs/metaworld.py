@@ -8,6 +8,7 @@ from typing import Any
 import gymnasium
 import numpy as np
 import torch
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import (
     Compose,
@@ -166,7 +167,12 @@ class MetaWorldGymEnv(gymnasium.Env):
     def depth_camera(self) -> DepthCamera:
         if self._camera is None:
             self._camera = DepthCamera(
-                self._mw.model, self.camera, image_size=self.image_size, crop_box=self.crop_box
+                self._mw.model,
+                self.camera,
+                image_size=self.image_size,
+                crop_box=self.crop_box,
+                # Antialiasing is for RGB only: a point-cloud-only env renders faster without.
+                multisample="pixels" in self.obs_modes,
             )
         return self._camera
 
@@ -228,6 +234,55 @@ class MetaWorldGymEnv(gymnasium.Env):
             self._camera.close()
             self._camera = None
         self._mw.close()
+
+
+class _MetaWorldGymWrapper(GymWrapper):
+    """:class:`~torchrl.envs.GymWrapper` with a direct step for :class:`MetaWorldGymEnv`.
+
+    The generic step encodes every entry through its spec, normalises the done flags of any gym
+    API and runs the info readers; for this env, whose outputs are known (arrays of the spec's
+    dtype and shape, Python bools, a float reward, the latched success), that costs about as
+    much as Meta-World's own step in state mode. This step builds the same tensordict (same
+    keys in the same order, dtypes, shapes and values) directly; frame skip or other info
+    readers take the generic step.
+    """
+
+    def _set_success_reader(self) -> None:
+        self._success_reader = default_info_dict_reader(
+            ["success"], spec=Composite(success=Categorical(2, shape=(), dtype=torch.bool))
+        )
+        self.set_info_dict_reader(self._success_reader)
+        # The specs are complete now; reading them through the env's properties every step
+        # costs more than the conversions themselves.
+        obs_spec = self.observation_spec
+        self._obs_layout = {
+            key: (obs_spec[key].dtype, obs_spec[key].shape) for key in obs_spec.keys()
+        }
+        self._step_keys = (self.action_key, self.reward_key, self.reward_spec.dtype)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        readers = self.info_dict_reader
+        if self.wrapper_frame_skip != 1 or readers != [getattr(self, "_success_reader", None)]:
+            return super()._step(tensordict)
+        action_key, reward_key, reward_dtype = self._step_keys
+        # As read_action: the action spec is continuous, so to_numpy is detach().cpu().numpy().
+        action = tensordict.get(action_key).detach().cpu().numpy()
+        obs, reward, terminated, truncated, info = self._env.step(action)
+        if "state" in obs:  # GymWrapper's name for it, moved last as read_obs does
+            obs["observation"] = obs.pop("state")
+        out = {}
+        for key, value in obs.items():
+            tensor = torch.as_tensor(value)  # shares memory, as spec.encode does
+            if (tensor.dtype, tensor.shape) != self._obs_layout[key]:
+                tensor = self.observation_spec[key].encode(value, ignore_device=True)
+            out[key] = tensor
+        out[reward_key] = torch.tensor([reward], dtype=reward_dtype)
+        out["truncated"] = torch.tensor([bool(truncated)])
+        out["done"] = torch.tensor([bool(terminated or truncated)])
+        out["terminated"] = torch.tensor([bool(terminated)])
+        out["success"] = torch.as_tensor(info["success"])  # what the success reader writes
+        td = TensorDict._new_unsafe(out, batch_size=tensordict.batch_size)
+        return td if self.device is None else td.to(self.device)
 
 
 def make_metaworld_env(
@@ -302,12 +357,8 @@ def make_metaworld_env(
         crop_box=crop_box,
         fps_backend=fps_backend,
     )
-    base = GymWrapper(gym_env, device=device)
-    base.set_info_dict_reader(
-        default_info_dict_reader(
-            ["success"], spec=Composite(success=Categorical(2, shape=(), dtype=torch.bool))
-        )
-    )
+    base = _MetaWorldGymWrapper(gym_env, device=device)
+    base._set_success_reader()
     # Every step says which task it is (a constant, shape [] like the datasets' entry), so
     # multi-task pipelines (goal prototypes, batched envs over several tasks) need no bookkeeping.
     primer = TensorDictPrimer(

@@ -226,8 +226,20 @@ def _robot_geom_mask(model: mujoco.MjModel, root_body: str = "base") -> np.ndarr
     return is_robot_body[model.geom_bodyid]
 
 
-def _make_renderer(model: mujoco.MjModel, image_size: int) -> mujoco.Renderer:
+def _make_renderer(
+    model: mujoco.MjModel, image_size: int, *, multisample: bool = True
+) -> mujoco.Renderer:
     ensure_offscreen_gl()
+    # The offscreen buffer is made from the model's visual settings (640x480, 4x MSAA by
+    # default) and cleared whole every frame: sized to the image, and single-sampled when no
+    # colour image is wanted, it renders depth ~10% faster under OSMesa, with the same values
+    # (checked pixel by pixel: llvmpipe's depth and segmentation ignore the multisampling).
+    # The settings are restored at once: the model is shared with the env's own renderers.
+    vis = model.vis
+    saved = (vis.global_.offwidth, vis.global_.offheight, vis.quality.offsamples)
+    vis.global_.offwidth = vis.global_.offheight = image_size
+    if not multisample:
+        vis.quality.offsamples = 0
     try:
         return mujoco.Renderer(model, image_size, image_size)
     except Exception as err:
@@ -238,6 +250,8 @@ def _make_renderer(model: mujoco.MjModel, image_size: int) -> mujoco.Renderer:
             "MUJOCO_GL=osmesa, or MUJOCO_GL=egl with a GPU, before Python starts; or import "
             "torchrl_core before torchrl/mujoco so it can choose for you."
         ) from err
+    finally:
+        vis.global_.offwidth, vis.global_.offheight, vis.quality.offsamples = saved
 
 
 class DepthCamera:
@@ -254,6 +268,10 @@ class DepthCamera:
         hide_sites: hide site markers (Meta-World draws its goal as a site: a visible goal
             marker would tell the policy where the goal is).
         robot_root: name of the body whose subtree is the robot (for robot removal).
+        multisample: render into a multisampled (antialiased) buffer, as MuJoCo does by
+            default. Only :meth:`rgb` needs it; a depth-only camera renders ~10% faster without
+            (same depth and segmentation under OSMesa; with a GPU driver, depth at geometry edges
+            is then the pixel centre's instead of one sub-sample's).
 
     Examples:
         >>> from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE as GO
@@ -274,6 +292,7 @@ class DepthCamera:
         crop_box: Sequence[Sequence[float]] = DEFAULT_CROP_BOX,
         hide_sites: bool = True,
         robot_root: str = "base",
+        multisample: bool = True,
     ) -> None:
         names = self.camera_names(model)
         if camera not in names:
@@ -285,7 +304,7 @@ class DepthCamera:
         self.image_size = image_size
         self.crop_box = check_crop_box(crop_box)
         self._cam_id = model.camera(camera).id
-        self._renderer = _make_renderer(model, image_size)
+        self._renderer = _make_renderer(model, image_size, multisample=multisample)
         self._option = mujoco.MjvOption()
         if hide_sites:
             self._option.sitegroup[:] = 0
