@@ -215,6 +215,19 @@ def test_train_core_policy_end_to_end_and_reload(stage12, tmp_path):
     assert bundle.policy.normalizer["action"].fitted
     res = bundle.evaluate("reach", 2, num_envs=2, max_steps=10)
     assert res.episodes == 2 and 0.0 <= res.success_rate <= 1.0
+    # the packaged env stack and actor run in a TorchRL Collector (docs/stage3_policies.md)
+    from torchrl.collectors import Collector
+
+    collector = Collector(
+        lambda: bundle.make_env("reach", max_episode_steps=10),
+        bundle.actor(),
+        frames_per_batch=8,
+        total_frames=16,
+    )
+    batches = list(collector)
+    collector.shutdown()
+    assert sum(b.numel() for b in batches) == 16
+    assert batches[0]["observation", "z_t"].shape[-2:] == (2, 64)
     with pytest.raises(ValueError, match="trained on"):
         bundle.make_env("pick-place")
 
