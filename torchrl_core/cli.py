@@ -411,6 +411,9 @@ def _add_train_policy(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--obs", choices=list(OBSERVATIONS), default="point_cloud")
     p.add_argument("--preset", choices=list(POLICY_PRESETS), default="cpu", help="model sizes")
     p.add_argument(
+        "--down-dims", type=int, nargs="+", default=None, help="UNet widths (override the preset)"
+    )
+    p.add_argument(
         "--encoder", default=None, help="Stage-I encoder.pt (goals with z_t / prototype)"
     )
     p.add_argument("--prototypes", default=None, help="Stage-II prototype bank (prototype goals)")
@@ -456,6 +459,7 @@ def _cmd_train_policy(args: argparse.Namespace) -> int:
         n_action_steps=args.n_action_steps,
         num_points=args.num_points,
         dispersive_weight=args.dispersive_weight,
+        overrides={"down_dims": tuple(args.down_dims)} if args.down_dims else {},
     )
     if args.encoder and policy.goal != "text":
         from torchrl_core.modules import load_outcome_encoder
@@ -598,7 +602,7 @@ def _add_quickstart(sub: argparse._SubParsersAction) -> None:
         "quickstart",
         help="the whole pipeline on a small embedded setting",
         description=(
-            "Demos for three Meta-World tasks, Stage I, Stage II, and three MP1-style policies "
+            "Demos for three Meta-World tasks, Stage I, Stage II, and three DP3-style policies "
             "(the backbone alone, +TEXT and +CORE), each evaluated on episodes disjoint from the "
             "demos; prints the success table and writes a report folder (markdown, PNG, JSON). "
             "About 10 minutes on 2 CPU cores, no download, no GPU. Rerunning resumes."

@@ -197,7 +197,7 @@ def load_study_config(name_or_path: str | Path) -> StudyConfig:
     Examples:
         >>> cfg = load_study_config("quickstart")
         >>> cfg.name, cfg.methods[:1]
-        ('quickstart', ['mp1'])
+        ('quickstart', ['dp3'])
     """
     path = Path(name_or_path)
     if str(name_or_path) in SHIPPED_STUDIES:
