@@ -248,6 +248,14 @@ def test_changing_z_goal_changes_the_trained_policy_actions(stage12, tmp_path):
         td["z_goal"] = -td["z_goal"]
         b = bundle.policy(td)["action_chunk"]
     assert a.shape == (3, 8, 4) and not torch.allclose(a, b)
+    # policy.pt round trip: a second load samples exactly the same chunks for a fixed seed
+    again = load_policy(result.policy_path)
+    with set_exploration_type(ExplorationType.RANDOM):
+        torch.manual_seed(7)
+        x = bundle.policy(td.clone())["action_chunk"]
+        torch.manual_seed(7)
+        y = again.policy(td.clone())["action_chunk"]
+    assert torch.equal(x, y)
 
 
 def test_resume_matches_uninterrupted(stage12, tmp_path):
