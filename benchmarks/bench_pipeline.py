@@ -88,6 +88,9 @@ def main() -> None:
     parser.add_argument("--max-steps", type=int, default=150)
     parser.add_argument("--skip-quickstart", action="store_true")
     parser.add_argument("--skip-eval", action="store_true")
+    parser.add_argument(
+        "--quickstart-out", default=None, help="keep the quickstart's folder here (default: temp)"
+    )
     args = parser.parse_args()
     print(
         f"# {date.today()} {platform.machine()} {platform.processor() or ''} python "
@@ -106,11 +109,17 @@ def main() -> None:
             ],
         )
     if not args.skip_quickstart:
-        folder = Path(tempfile.mkdtemp(prefix="bench_quickstart_"))
-        try:
+        if args.quickstart_out:
+            folder = Path(args.quickstart_out)
+            if folder.exists():
+                raise SystemExit(f"{folder} exists: the benchmark times a fresh quickstart.")
             quickstart(folder)
-        finally:
-            shutil.rmtree(folder, ignore_errors=True)
+        else:
+            folder = Path(tempfile.mkdtemp(prefix="bench_quickstart_"))
+            try:
+                quickstart(folder)
+            finally:
+                shutil.rmtree(folder, ignore_errors=True)
 
 
 if __name__ == "__main__":

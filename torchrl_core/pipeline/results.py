@@ -841,7 +841,7 @@ def write_report(
     seeds = sorted({c.seed for c in cell_list})
     parts = [
         f"# {title}\n",
-        f"{len(cell_list)} training runs: {len(summary['tasks'])} task(s), methods "
+        f"{len(cell_list)} results (task x method x seed; a multi-task policy gives one per task): {len(summary['tasks'])} task(s), methods "
         f"{', '.join(summary['methods'])}, seeds {', '.join(map(str, seeds))}.\n",
         "## Protocols\n",
         "- " + PROTOCOLS["dp3"].format(k=k),
