@@ -350,3 +350,19 @@ def test_cli_train_policy_and_evaluate(stage12, tmp_path, capsys):
     no_encoder = train_argv + ["--goal", "core", "--out", str(tmp_path / "core")]
     assert cli_main(no_encoder) == 2
     assert "needs the Stage-I encoder" in capsys.readouterr().err
+
+
+def test_non_finite_loss_stops_training_before_the_update(stage12, tmp_path, monkeypatch):
+    from torchrl_core.data import ChunkWindowBuffer
+
+    real_sample = ChunkWindowBuffer.sample
+
+    def poisoned(self, *args, **kwargs):
+        batch = real_sample(self, *args, **kwargs)
+        batch["observation", "state"][0, 0, 0] = float("nan")
+        return batch
+
+    monkeypatch.setattr(ChunkWindowBuffer, "sample", poisoned)
+    cfg = _cfg(stage12, tmp_path / "run", goal="none", eval_every=0)
+    with pytest.raises(FloatingPointError, match=r"step 1 .*\('observation', 'state'\)"):
+        train_policy(cfg, progress=False)

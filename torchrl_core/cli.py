@@ -712,7 +712,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return args.func(args)
-    except (ValueError, FileExistsError, FileNotFoundError, RuntimeError) as err:
+    except (
+        ValueError,
+        FileExistsError,
+        FileNotFoundError,
+        RuntimeError,
+        FloatingPointError,
+    ) as err:
         print(f"torchrl-core {args.command}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

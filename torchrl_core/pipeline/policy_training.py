@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl import torchrl_logger
 from torchrl.record.loggers import get_logger
@@ -496,6 +496,22 @@ def _evaluate_tasks(
     return results
 
 
+def _non_finite_message(
+    step: int, metrics: TensorDictBase, loss_keys: list[str], batch: TensorDictBase
+) -> str:
+    bad_losses = [k for k in loss_keys if not torch.isfinite(metrics[k]).all()]
+    bad_inputs = [
+        str(k)
+        for k, v in batch.items(True, True)
+        if v.is_floating_point() and not torch.isfinite(v).all()
+    ]
+    return f"Stage III: non-finite loss at step {step + 1} ({', '.join(bad_losses)}); " + (
+        f"the batch has non-finite values in {bad_inputs}: check the demos."
+        if bad_inputs
+        else "the batch is finite: lower the learning rate (the last checkpoint is intact)."
+    )
+
+
 def train_policy(
     cfg: PolicyTrainingConfig,
     *,
@@ -639,9 +655,13 @@ def train_policy(
     loss_keys = None
     while step < total_steps and (budget is None or elapsed < budget):
         policy.train()
-        metrics = loss_module(policy.loss_inputs(buffer.sample()))
+        batch = buffer.sample()
+        metrics = loss_module(policy.loss_inputs(batch))
         loss_keys = loss_keys or [k for k in metrics.keys() if k.startswith("loss_")]
         total = sum(metrics[k] for k in loss_keys)
+        if not torch.isfinite(total):
+            # stop before the update: a NaN step would silently corrupt the weights and the EMA
+            raise FloatingPointError(_non_finite_message(step, metrics, loss_keys, batch))
         optimizer.zero_grad(set_to_none=True)
         total.backward()
         optimizer.step()
