@@ -113,6 +113,12 @@ def test_study_end_to_end_resume_and_kill(tmp_path, monkeypatch):
     assert len(list((out / "encoders").rglob("encoder.pt"))) == 1
     assert len(list((out / "prototypes").glob("*.pt"))) == 1
 
+    # a subset of the methods: the finished cells are read back, nothing is rerun
+    subset = run_study(cfg, out, progress=False, only_methods=["mp1+core"])
+    assert [c.method for c in subset["cells"]] == ["mp1+core"]
+    assert first[0].stat().st_mtime_ns == mtime
+    with pytest.raises(ValueError, match="not in the study"):
+        run_study(cfg, out, progress=False, only_methods=["dp3"])
     with pytest.raises(ValueError, match="another config"):
         run_study(StudyConfig(**(TINY | {"seeds": [1]})), out, progress=False)
 

@@ -571,6 +571,7 @@ def _add_study(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", required=True, help="a shipped config name or a JSON file")
     p.add_argument("--out", default=None, help="study folder (default: runs/<config name>)")
     p.add_argument("--max-cells", type=int, default=None, help="stop after this many cells")
+    p.add_argument("--only", nargs="+", default=None, help="run only these methods' cells")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.set_defaults(func=_cmd_study)
 
@@ -592,7 +593,9 @@ def _cmd_study(args: argparse.Namespace) -> int:
 
     cfg = load_study_config(args.config)
     out = args.out or os.path.join("runs", cfg.name)
-    result = run_study(cfg, out, progress=not args.no_progress, max_cells=args.max_cells)
+    result = run_study(
+        cfg, out, progress=not args.no_progress, max_cells=args.max_cells, only_methods=args.only
+    )
     _print_study(result)
     return 0
 

@@ -468,6 +468,7 @@ def run_study(
     *,
     progress: bool = True,
     max_cells: int | None = None,
+    only_methods: list[str] | None = None,
 ) -> dict[str, Any]:
     """Runs (or resumes) every cell of ``cfg`` under ``out`` and writes the report.
 
@@ -477,6 +478,8 @@ def run_study(
             ``cells/``, ``report/``).
         progress: show progress bars (cells, with an ETA, and each stage).
         max_cells: stop after this many cells (the finished ones count); ``None``: all.
+        only_methods: run only the cells of these methods (the report covers the cells run or
+            already finished among them); the config, hence resuming, is unaffected.
 
     Returns:
         ``{"cells": [CellResult...], "report": {name: path}, "seconds": {...}, "done": n,
@@ -500,6 +503,11 @@ def run_study(
         atomic_write_text(config_file, json.dumps(wanted, indent=2))
     runner = _Runner(cfg, out, progress)
     cells = study_cells(cfg)
+    if only_methods is not None:
+        unknown = set(only_methods) - set(cfg.methods)
+        if unknown:
+            raise ValueError(f"methods {sorted(unknown)} are not in the study's {cfg.methods}.")
+        cells = [c for c in cells if c.method in only_methods]
     todo = cells if max_cells is None else cells[:max_cells]
     results: list[CellResult] = []
     seconds: dict[str, float] = {}
