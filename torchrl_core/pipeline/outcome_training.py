@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -40,6 +39,7 @@ from torchrl_core.modules import (
     save_outcome_encoder,
 )
 from torchrl_core.objectives import OutcomeRepresentationLoss
+from torchrl_core.pipeline._run_dir import check_resumable, prepare_run_dir
 from torchrl_core.pipeline.outcome_diagnostics import evaluate_outcome_encoder
 
 __all__ = [
@@ -195,34 +195,6 @@ def _pos_weight(setting: float | str | None, frames: TensorDictBase) -> float | 
 _RESUME_MAY_CHANGE = {"max_steps", "max_minutes", "log_every", "checkpoint_every", "logger"}
 
 
-def _check_resumable(saved: dict[str, Any], wanted: dict[str, Any], path: Path) -> None:
-    differ = [k for k in wanted if k not in _RESUME_MAY_CHANGE and saved.get(k) != wanted[k]]
-    if differ:
-        raise ValueError(
-            f"Cannot resume {path}: it was trained with other settings ({', '.join(differ)}). "
-            "Start a new run (another out folder, or overwrite)."
-        )
-
-
-def _prepare_out_dir(out: Path, *, resume: bool, overwrite: bool) -> Path | None:
-    checkpoint = out / "checkpoint.pt"
-    if out.exists() and any(out.iterdir()):
-        if resume and checkpoint.exists():
-            return checkpoint
-        if not overwrite:
-            raise FileExistsError(
-                f"{out} is not empty; pass resume=True (CLI: --resume) to continue its run, or "
-                "overwrite=True (CLI: --overwrite) to start again."
-            )
-        if not (out / "stage1_config.json").exists() and not checkpoint.exists():
-            raise FileExistsError(
-                f"{out} holds something other than a Stage-I run; not replacing it."
-            )
-        shutil.rmtree(out)
-    out.mkdir(parents=True, exist_ok=True)
-    return None
-
-
 def train_outcome_encoder(
     cfg: OutcomeTrainingConfig,
     *,
@@ -240,7 +212,9 @@ def train_outcome_encoder(
         0.99
     """
     out = Path(cfg.out)
-    checkpoint_path = _prepare_out_dir(out, resume=resume, overwrite=overwrite)
+    checkpoint_path = prepare_run_dir(
+        out, resume=resume, overwrite=overwrite, marker="stage1_config.json", what="Stage-I"
+    )
     (out / "stage1_config.json").write_text(json.dumps(asdict(cfg), indent=2))
     torch.manual_seed(cfg.seed)
 
@@ -284,7 +258,7 @@ def train_outcome_encoder(
     logger_state = None
     if checkpoint_path is not None:
         state = torch.load(checkpoint_path, weights_only=False)
-        _check_resumable(state["config"], asdict(cfg), checkpoint_path)
+        check_resumable(state["config"], asdict(cfg), checkpoint_path, _RESUME_MAY_CHANGE)
         encoder.load_state_dict(state["encoder"])
         heads.load_state_dict(state["heads"])
         optimizer.load_state_dict(state["optimizer"])

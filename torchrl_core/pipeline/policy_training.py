@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -42,6 +41,7 @@ from torchrl_core.modules import (
     load_outcome_encoder,
     make_ema,
 )
+from torchrl_core.pipeline._run_dir import check_resumable, prepare_run_dir
 from torchrl_core.pipeline.evaluation import EvaluationResult, evaluate_policy
 from torchrl_core.pipeline.policy_config import PolicyConfig, build_policy
 from torchrl_core.pipeline.policy_env import make_chunk_actor, make_policy_env
@@ -343,36 +343,8 @@ def _prepare_frames(
 # ----------------------------------------------------------------------------- files
 
 
-def _prepare_out_dir(out: Path, *, resume: bool, overwrite: bool) -> Path | None:
-    checkpoint = out / "checkpoint.pt"
-    if out.exists() and any(out.iterdir()):
-        if resume and checkpoint.exists():
-            return checkpoint
-        if not overwrite:
-            raise FileExistsError(
-                f"{out} is not empty; pass resume=True (CLI: --resume) to continue its run, or "
-                "overwrite=True (CLI: --overwrite) to start again."
-            )
-        if not (out / "policy_config.json").exists():
-            raise FileExistsError(
-                f"{out} holds something other than a policy run; not replacing it."
-            )
-        shutil.rmtree(out)
-    out.mkdir(parents=True, exist_ok=True)
-    return None
-
-
 # ``epochs`` fixes the length of the cosine schedule, so a resumed run must keep it.
 _RESUME_MAY_CHANGE = {"max_minutes", "log_every", "checkpoint_every", "logger"}
-
-
-def _check_resumable(saved: dict[str, Any], wanted: dict[str, Any], path: Path) -> None:
-    differ = [k for k in wanted if k not in _RESUME_MAY_CHANGE and saved.get(k) != wanted[k]]
-    if differ:
-        raise ValueError(
-            f"Cannot resume {path}: it was trained with other settings ({', '.join(differ)}). "
-            "Start a new run (another out folder, or overwrite)."
-        )
 
 
 def _save_policy_file(
@@ -532,7 +504,9 @@ def train_policy(
         {'successes': 17, 'episodes': 20}
     """
     out = Path(cfg.out)
-    checkpoint_path = _prepare_out_dir(out, resume=resume, overwrite=overwrite)
+    checkpoint_path = prepare_run_dir(
+        out, resume=resume, overwrite=overwrite, marker="policy_config.json", what="policy"
+    )
     atomic_write_text(out / "policy_config.json", json.dumps(cfg.to_dict(), indent=2))
     torch.manual_seed(cfg.seed)
     pcfg: PolicyConfig = cfg.policy  # type: ignore[assignment]
@@ -579,7 +553,7 @@ def train_policy(
     step, elapsed, evaluations, logger_state = 0, 0.0, [], None
     if checkpoint_path is not None:
         state = torch.load(checkpoint_path, weights_only=False)
-        _check_resumable(state["config"], cfg.to_dict(), checkpoint_path)
+        check_resumable(state["config"], cfg.to_dict(), checkpoint_path, _RESUME_MAY_CHANGE)
         policy.load_state_dict(state["policy"])
         if ema is not None:
             ema.load_state_dict(state["ema"])
