@@ -56,8 +56,7 @@ def fake_obs(batch: int) -> dict[str, torch.Tensor]:
     }
 
 
-@torch.no_grad()
-def chunk_latency(backbone: str, variant: str, repeats: int) -> float:
+def _chunk_fn(backbone: str, variant: str):
     obs_encoder, goal, actor, _, outcome = build(backbone, variant)
     obs_encoder.eval()
     z_goal = torch.nn.functional.normalize(torch.randn(1, D), dim=-1)
@@ -68,15 +67,25 @@ def chunk_latency(backbone: str, variant: str, repeats: int) -> float:
         cond = goal(obs_encoder(obs), z_t, z_goal if outcome is not None else None)
         return actor(TensorDict({"condition": cond}, batch_size=[1]))["action_chunk"]
 
+    return one_chunk
+
+
+@torch.no_grad()
+def chunk_latency(backbone: str, variants: tuple[str, ...], repeats: int) -> dict[str, float]:
+    """Median ms per chunk of each variant, timed in alternation so that drifts of the machine
+    (frequency, other processes) hit every variant alike."""
+    fns = {v: _chunk_fn(backbone, v) for v in variants}
+    times: dict[str, list[float]] = {v: [] for v in variants}
     with set_exploration_type(ExplorationType.RANDOM):
-        for _ in range(3):
-            one_chunk()
-        times = []
+        for fn in fns.values():
+            for _ in range(3):
+                fn()
         for _ in range(repeats):
-            start = time.perf_counter()
-            one_chunk()
-            times.append(time.perf_counter() - start)
-    return sorted(times)[len(times) // 2] * 1e3
+            for v, fn in fns.items():
+                start = time.perf_counter()
+                fn()
+                times[v].append(time.perf_counter() - start)
+    return {v: sorted(t)[len(t) // 2] * 1e3 for v, t in times.items()}
 
 
 def train_rate(backbone: str, variant: str, batch: int, steps: int) -> float:
@@ -119,7 +128,9 @@ def main() -> None:
     )
     print(f"# H={H}, A={A}, n_obs_steps={TO}, {N_POINTS} points; UNet cpu preset (64-128-256)")
     lat = {
-        (b, v): chunk_latency(b, v, args.repeats) for b in ("dp3", "mp1") for v in ("none", "core")
+        (b, v): ms
+        for b in ("dp3", "mp1")
+        for v, ms in chunk_latency(b, ("none", "core"), args.repeats).items()
     }
     print("\nPer-chunk inference latency, batch 1 (median ms)")
     print(f"{'backbone':<26}{'none':>10}{'CORE':>10}{'CORE adds':>12}")
