@@ -132,9 +132,7 @@ class PolicyConfig:
         _choice("obs", self.obs, tuple(OBSERVATIONS))
         _choice("preset", self.preset, tuple(POLICY_PRESETS))
         for name in ("horizon", "n_obs_steps", "n_action_steps", "num_points", "action_dim"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+            check_positive_int(name, getattr(self, name))
         if self.horizon < self.n_obs_steps - 1 + self.n_action_steps:
             raise ValueError(
                 f"horizon ({self.horizon}) must cover the executed actions: it needs >= "
@@ -191,6 +189,12 @@ class PolicyConfig:
         if unknown:
             raise ValueError(f"unknown PolicyConfig field(s) {sorted(unknown)}.")
         return cls(**data)
+
+
+def check_positive_int(name: str, value: Any) -> None:
+    """Raises a ValueError naming ``name`` unless ``value`` is an int >= 1 (bools refused)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}.")
 
 
 def _choice(name: str, value: Any, accepted: tuple[str, ...]) -> None:

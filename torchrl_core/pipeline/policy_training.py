@@ -43,7 +43,7 @@ from torchrl_core.modules import (
 )
 from torchrl_core.pipeline._run_dir import check_resumable, prepare_run_dir
 from torchrl_core.pipeline.evaluation import EvaluationResult, evaluate_policy
-from torchrl_core.pipeline.policy_config import PolicyConfig, build_policy
+from torchrl_core.pipeline.policy_config import PolicyConfig, build_policy, check_positive_int
 from torchrl_core.pipeline.policy_env import make_chunk_actor, make_policy_env
 from torchrl_core.transforms import GoalPrototypeTransform, OutcomeEmbeddingTransform
 
@@ -121,13 +121,13 @@ class PolicyTrainingConfig:
         if self.tasks is not None:
             self.tasks = [resolve_task_name(t) for t in self.tasks]
         for name in ("epochs", "batch_size", "eval_episodes", "eval_envs", "eval_max_steps"):
-            _positive(name, getattr(self, name))
+            check_positive_int(name, getattr(self, name))
         for name in ("log_every", "checkpoint_every"):
-            _positive(name, getattr(self, name))
+            check_positive_int(name, getattr(self, name))
         if self.eval_every < 0:
             raise ValueError(f"eval_every must be >= 0 (0: no evaluation), got {self.eval_every}.")
         if self.max_demos is not None:
-            _positive("max_demos", self.max_demos)
+            check_positive_int("max_demos", self.max_demos)
         source = self.policy.goal_source
         if (self.policy.needs_z_t or source == "prototype") and not self.encoder:
             raise ValueError(
@@ -142,11 +142,6 @@ class PolicyTrainingConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
-
-
-def _positive(name: str, value: Any) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}.")
 
 
 @dataclass
