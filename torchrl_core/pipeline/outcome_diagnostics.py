@@ -127,17 +127,19 @@ def evaluate_outcome_encoder(
 def plot_outcome_embeddings(z: torch.Tensor, frames: TensorDictBase, path: str | Path) -> Path:
     """A 2-D PCA of the embeddings: successful demos coloured by time-to-goal, terminal frames
     ringed, failed demos as grey crosses."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # Figure + the Agg canvas directly: no pyplot, so no global backend switch in the caller
+    # (matplotlib.use("Agg") here would stop a notebook from showing its own figures inline).
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
     from sklearn.decomposition import PCA
 
     xy = PCA(n_components=2).fit_transform(z.numpy()) if z.shape[0] >= 2 else z[:, :2].numpy()
     success = frames["episode_success"].numpy()
     terminal = frames["is_terminal"].squeeze(-1).numpy() > 0.5
     failed_terminal = (frames["category"] == 2).numpy()
-    fig, ax = plt.subplots(figsize=(6.5, 5))
+    fig = Figure(figsize=(6.5, 5))
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
     ax.scatter(
         xy[~success, 0], xy[~success, 1], marker="x", c="0.6", s=14, label="failed demos", zorder=3
     )
@@ -174,5 +176,4 @@ def plot_outcome_embeddings(z: torch.Tensor, frames: TensorDictBase, path: str |
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return path
