@@ -28,7 +28,7 @@ fi
 STAMP="$VENV/.torchrl_core_installed"
 if [ ! -f "$STAMP" ] || [ "$ROOT/pyproject.toml" -nt "$STAMP" ] || [ "$ROOT/constraints.txt" -nt "$STAMP" ]; then
   echo "[setup] installing torchrl_core and its pinned dependencies"
-  "${PIP[@]}" install -c "$ROOT/constraints.txt" -e "$ROOT[test,all]"
+  "${PIP[@]}" install -c "$ROOT/constraints.txt" -e "$ROOT[test,all,docs]"
   touch "$STAMP"
 fi
 export MUJOCO_GL="${MUJOCO_GL:-osmesa}"

@@ -1,28 +1,52 @@
-"""Every tutorial runs to the end (they are the first code a new user executes)."""
+"""Every tutorial notebook executes to the end, and its two forms agree.
+
+Each tutorial is a Jupyter notebook paired by jupytext with a percent-format script
+(``tutorials/NN_name.ipynb`` and ``tutorials/NN_name.py``): the script keeps diffs readable, the
+notebook is what readers open. The notebook is executed here by a real Jupyter kernel (nbclient), in
+a scratch folder, on the tiny settings the tutorials use by default.
+"""
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-TUTORIALS = sorted((Path(__file__).parents[1] / "tutorials").glob("[0-9]*.py"))
+jupytext = pytest.importorskip("jupytext")
+nbclient = pytest.importorskip("nbclient")
+
+TUTORIALS = Path(__file__).parents[1] / "tutorials"
+SCRIPTS = sorted(TUTORIALS.glob("[0-9][0-9]_*.py"))
 
 
-@pytest.mark.parametrize("script", TUTORIALS, ids=lambda p: p.stem)
-def test_tutorial_runs(script: Path, tmp_path: Path) -> None:
-    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "osmesa")}
-    result = subprocess.run(
-        [sys.executable, str(script)],
-        cwd=tmp_path,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
+def _sources(path: Path) -> list[tuple[str, str]]:
+    return [(cell.cell_type, cell.source.strip()) for cell in jupytext.read(path).cells]
+
+
+def test_there_are_tutorials() -> None:
+    assert len(SCRIPTS) >= 6, [p.name for p in SCRIPTS]
+
+
+@pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: p.stem)
+def test_notebook_and_script_agree(script: Path) -> None:
+    notebook = script.with_suffix(".ipynb")
+    assert notebook.exists(), f"{notebook.name} is missing: run `jupytext --sync {script}`"
+    assert _sources(notebook) == _sources(script), (
+        f"{notebook.name} and {script.name} differ: run `jupytext --sync {script}`"
     )
-    assert result.returncode == 0, result.stderr[-3000:]
+    outputs = [c for c in jupytext.read(notebook).cells if c.get("outputs")]
+    assert not outputs, f"{notebook.name} is committed with outputs: clear them"
+
+
+@pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: p.stem)
+def test_notebook_executes(script: Path, tmp_path: Path) -> None:
+    notebook = jupytext.read(script.with_suffix(".ipynb"))
+    client = nbclient.NotebookClient(
+        notebook,
+        timeout=900,
+        kernel_name="python3",
+        resources={"metadata": {"path": str(tmp_path)}},
+    )
+    client.execute()  # raises CellExecutionError, with the failing cell and traceback
     figures = list((tmp_path / "outputs").rglob("*.png"))
     assert figures, "a tutorial should leave its figures under outputs/"

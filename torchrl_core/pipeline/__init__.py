@@ -1,4 +1,5 @@
-"""Training loops and evaluation: Stage I (outcome encoder) and Stage III (chunk policies)."""
+"""Training loops, evaluation and studies: Stage I (outcome encoder), Stage III (chunk policies),
+success-rate evaluation, the evaluation protocols and the study runner."""
 
 from __future__ import annotations
 
@@ -28,31 +29,15 @@ from torchrl_core.pipeline.policy_env import (
     make_policy_env,
     policy_env_obs_modes,
 )
-
-__all__ = [
-    "BACKBONE_NAMES",
-    "GOAL_METHODS",
-    "OBSERVATIONS",
-    "POLICY_PRESETS",
-    "ChunkSlice",
-    "EvaluationResult",
-    "PolicyConfig",
-    "build_policy",
-    "evaluate_policy",
-    "make_chunk_actor",
-    "make_policy_env",
-    "policy_env_obs_modes",
-    "TRAINING_PRESETS",
-    "OutcomeTrainingConfig",
-    "OutcomeTrainingResult",
-    "embed_frames",
-    "evaluate_outcome_encoder",
-    "plot_outcome_embeddings",
-    "train_outcome_encoder",
-]
-
-# Evaluation protocols (DP3/MP1 top-k and final checkpoint), paper-style tables and reports.
-from torchrl_core.pipeline.results import (  # noqa: E402
+from torchrl_core.pipeline.policy_training import (
+    PERIODIC_EVAL_SEED,
+    PolicyBundle,
+    PolicyTrainingConfig,
+    PolicyTrainingResult,
+    load_policy,
+    train_policy,
+)
+from torchrl_core.pipeline.results import (
     DIFFICULTY_GROUPS,
     PROTOCOLS,
     CellResult,
@@ -65,8 +50,45 @@ from torchrl_core.pipeline.results import (  # noqa: E402
     wilson_interval,
     write_report,
 )
+from torchrl_core.pipeline.study import (
+    SHIPPED_STUDIES,
+    StudyCell,
+    StudyConfig,
+    StudySetting,
+    load_study_config,
+    parse_method,
+    run_study,
+)
 
-__all__ += [
+__all__ = [
+    # Stage I
+    "TRAINING_PRESETS",
+    "OutcomeTrainingConfig",
+    "OutcomeTrainingResult",
+    "train_outcome_encoder",
+    "embed_frames",
+    "evaluate_outcome_encoder",
+    "plot_outcome_embeddings",
+    # Stage III
+    "BACKBONE_NAMES",
+    "GOAL_METHODS",
+    "OBSERVATIONS",
+    "POLICY_PRESETS",
+    "PolicyConfig",
+    "build_policy",
+    "ChunkSlice",
+    "make_chunk_actor",
+    "make_policy_env",
+    "policy_env_obs_modes",
+    "PERIODIC_EVAL_SEED",
+    "PolicyBundle",
+    "PolicyTrainingConfig",
+    "PolicyTrainingResult",
+    "load_policy",
+    "train_policy",
+    # evaluation and protocols
+    "EvaluationResult",
+    "evaluate_policy",
     "DIFFICULTY_GROUPS",
     "PROTOCOLS",
     "CellResult",
@@ -78,4 +100,12 @@ __all__ += [
     "top_k_mean",
     "wilson_interval",
     "write_report",
+    # studies
+    "SHIPPED_STUDIES",
+    "StudyCell",
+    "StudyConfig",
+    "StudySetting",
+    "load_study_config",
+    "parse_method",
+    "run_study",
 ]
