@@ -14,6 +14,11 @@ from torchrl_core.data.dataset import (
     write_demo_dataset,
 )
 from torchrl_core.data.demonstrators import DEMONSTRATORS, DemonstratorConfig, ScriptedDemonstrator
+from torchrl_core.data.external import (
+    LEROBOT_VERSIONS,
+    load_lerobot_episodes,
+    write_action_free_dataset,
+)
 from torchrl_core.data.generation import (
     SEED_OFFSETS,
     DemoSpec,
@@ -58,4 +63,7 @@ __all__ = [
     "generate_task_datasets",
     "read_metadata",
     "write_demo_dataset",
+    "LEROBOT_VERSIONS",
+    "load_lerobot_episodes",
+    "write_action_free_dataset",
 ]
