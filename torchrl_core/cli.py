@@ -31,6 +31,13 @@ Run `torchrl-core <subcommand> --help` for the options of each.
 """
 
 
+_DEVICE_HELP = "device: cpu, cuda, cuda:N or mps"
+
+
+def _add_device(p: argparse.ArgumentParser, default: str | None, what: str) -> None:
+    p.add_argument("--device", default=default, help=f"{_DEVICE_HELP} ({what})")
+
+
 def _add_generate(sub: argparse._SubParsersAction) -> None:
     from torchrl_core.data import DEMONSTRATORS
     from torchrl_core.envs import OBS_MODES
@@ -241,6 +248,7 @@ def _add_train_encoder(sub: argparse._SubParsersAction) -> None:
         help="TorchRL logger: csv, tensorboard, wandb, mlflow ('' for none)",
     )
     p.add_argument("--seed", type=int, default=d.seed)
+    _add_device(p, d.device, "the encoder and each batch; a resumed run may change it")
     p.add_argument(
         "--resume", action="store_true", help="continue the run in --out from its checkpoint"
     )
@@ -277,6 +285,7 @@ def _cmd_train_encoder(args: argparse.Namespace) -> int:
         eval_fraction=args.eval_fraction,
         logger=args.logger,
         seed=args.seed,
+        device=args.device,
     )
     result = train_outcome_encoder(
         cfg, resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress
@@ -439,6 +448,11 @@ def _add_train_policy(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint-every", type=int, default=d["checkpoint_every"].default)
     p.add_argument("--logger", default="csv", help="TorchRL logger: csv, tensorboard, wandb, ''")
     p.add_argument("--seed", type=int, default=0)
+    _add_device(
+        p,
+        d["device"].default,
+        "the policy, the encoder and each batch; the evaluation envs step on the CPU",
+    )
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--overwrite", action="store_true", help="replace the run in --out")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -485,6 +499,7 @@ def _cmd_train_policy(args: argparse.Namespace) -> int:
         checkpoint_every=args.checkpoint_every,
         logger=args.logger,
         seed=args.seed,
+        device=args.device,
     )
     result = train_policy(
         cfg, resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress
@@ -519,16 +534,18 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--parallel", action="store_true", help="one process per env")
     p.add_argument("--max-steps", type=int, default=300, help="episode limit")
     p.add_argument("--seed", type=int, default=0, help="seed of the policy's sampling noise")
+    _add_device(p, "cpu", "the policy; the envs step on the CPU")
     p.add_argument("--json", default=None, help="also write the results to this JSON file")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=_cmd_evaluate)
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from torchrl_core.pipeline._device import resolve_device
     from torchrl_core.pipeline.policy_training import load_policy
     from torchrl_core.pipeline.results import wilson_interval
 
-    bundle = load_policy(args.policy)
+    bundle = load_policy(args.policy, map_location=resolve_device(args.device))
     tasks = args.tasks or bundle.tasks
     results = {}
     for task in tasks:
@@ -572,6 +589,7 @@ def _add_study(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=None, help="study folder (default: runs/<config name>)")
     p.add_argument("--max-cells", type=int, default=None, help="stop after this many cells")
     p.add_argument("--only", nargs="+", default=None, help="run only these methods' cells")
+    _add_device(p, None, "overrides the config's 'device'; a study may resume on another one")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.set_defaults(func=_cmd_study)
 
@@ -592,6 +610,10 @@ def _cmd_study(args: argparse.Namespace) -> int:
     from torchrl_core.pipeline.study import load_study_config, run_study
 
     cfg = load_study_config(args.config)
+    if args.device is not None:
+        from torchrl_core.pipeline._device import check_device_name
+
+        cfg.device = check_device_name(args.device)
     out = args.out or os.path.join("runs", cfg.name)
     result = run_study(
         cfg, out, progress=not args.no_progress, max_cells=args.max_cells, only_methods=args.only

@@ -39,6 +39,13 @@ from torchrl_core.modules import (
     save_outcome_encoder,
 )
 from torchrl_core.objectives import OutcomeRepresentationLoss
+from torchrl_core.pipeline._device import (
+    check_device_name,
+    resolve_device,
+    rng_states,
+    set_rng_states,
+    to_cpu,
+)
 from torchrl_core.pipeline._run_dir import check_resumable, prepare_run_dir
 from torchrl_core.pipeline.outcome_diagnostics import evaluate_outcome_encoder
 
@@ -91,6 +98,10 @@ class OutcomeTrainingConfig:
         log_every, checkpoint_every: in steps.
         logger: TorchRL logger type (``"csv"``, ``"tensorboard"``, ``"wandb"``, ...).
         seed: seeds the model, the split and the sampler.
+        device: where the encoder, its heads, the loss and the optimiser state live and each
+            batch is sent (``"cpu"``, ``"cuda"``, ``"cuda:N"``, ``"mps"``); the frames stay in
+            CPU memory. Files are written with CPU tensors, and a run may resume on another
+            device (its numbers then differ from an uninterrupted run's).
     """
 
     data: list[str]
@@ -120,11 +131,13 @@ class OutcomeTrainingConfig:
     checkpoint_every: int = 250
     logger: str = "csv"
     seed: int = 0
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
         self.data = [
             str(p) for p in ([self.data] if isinstance(self.data, (str, Path)) else self.data)
         ]
+        self.device = check_device_name(self.device)
         if not 0.0 <= self.eval_fraction < 1.0:
             raise ValueError(f"eval_fraction must be in [0, 1), got {self.eval_fraction}.")
         for name in ("batch_size", "max_steps", "log_every", "checkpoint_every"):
@@ -192,7 +205,14 @@ def _pos_weight(setting: float | str | None, frames: TensorDictBase) -> float | 
     return (frames.shape[0] - terminal) / max(terminal, 1.0)
 
 
-_RESUME_MAY_CHANGE = {"max_steps", "max_minutes", "log_every", "checkpoint_every", "logger"}
+_RESUME_MAY_CHANGE = {
+    "max_steps",
+    "max_minutes",
+    "log_every",
+    "checkpoint_every",
+    "logger",
+    "device",
+}
 
 
 def train_outcome_encoder(
@@ -211,6 +231,7 @@ def train_outcome_encoder(
         >>> result.diagnostics["terminal_auroc"]  # doctest: +SKIP
         0.99
     """
+    device = resolve_device(cfg.device)  # before touching the run folder: fail early
     out = Path(cfg.out)
     checkpoint_path = prepare_run_dir(
         out, resume=resume, overwrite=overwrite, marker="stage1_config.json", what="Stage-I"
@@ -250,6 +271,7 @@ def train_outcome_encoder(
         pos_weight=_pos_weight(cfg.terminal_pos_weight, train_frames),
     )
     loss_module.set_observation_key(cfg.obs_key)
+    loss_module.to(device)  # the encoder, the heads and the loss's buffers (pos_weight)
     optimizer = torch.optim.AdamW(
         loss_module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay
     )
@@ -257,13 +279,15 @@ def train_outcome_encoder(
     step, elapsed = 0, 0.0
     logger_state = None
     if checkpoint_path is not None:
-        state = torch.load(checkpoint_path, weights_only=False)
+        # CPU tensors in the file; load_state_dict copies them onto the modules' device, and
+        # the optimiser moves its state to its parameters' device
+        state = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
         check_resumable(state["config"], asdict(cfg), checkpoint_path, _RESUME_MAY_CHANGE)
         encoder.load_state_dict(state["encoder"])
         heads.load_state_dict(state["heads"])
         optimizer.load_state_dict(state["optimizer"])
         sampler.load_state_dict(state["sampler"])
-        torch.set_rng_state(state["torch_rng"])
+        set_rng_states(state, device)
         step, elapsed, logger_state = state["step"], state["seconds"], state.get("logger")
         torchrl_logger.info(f"Resuming Stage I from step {step} ({checkpoint_path})")
     logger = (
@@ -282,11 +306,11 @@ def train_outcome_encoder(
             {
                 "step": step,
                 "seconds": elapsed,
-                "encoder": encoder.state_dict(),
-                "heads": heads.state_dict(),
-                "optimizer": optimizer.state_dict(),
+                "encoder": to_cpu(encoder.state_dict()),
+                "heads": to_cpu(heads.state_dict()),
+                "optimizer": to_cpu(optimizer.state_dict()),
                 "sampler": sampler.state_dict(),
-                "torch_rng": torch.get_rng_state(),
+                **rng_states(device),
                 "logger": logger.state_dict()
                 if logger is not None and hasattr(logger, "state_dict")
                 else None,
@@ -300,7 +324,10 @@ def train_outcome_encoder(
     start = time.perf_counter() - elapsed
     while step < cfg.max_steps and (budget is None or elapsed < budget):
         loss_module.train()
-        metrics = loss_module(buffer.sample())
+        batch = buffer.sample()
+        if device.type != "cpu":
+            batch = batch.to(device, non_blocking=True)  # host to device: safe without a sync
+        metrics = loss_module(batch)
         total = sum(v for k, v in metrics.items() if k.startswith("loss_"))
         optimizer.zero_grad(set_to_none=True)
         total.backward()
@@ -326,6 +353,10 @@ def train_outcome_encoder(
         f"Stage I: {step} steps in {elapsed:.0f} s ({samples / max(elapsed, 1e-9):.1f} samples/s)"
     )
 
+    # The held-out diagnostics (sklearn, matplotlib) read CPU tensors: run them on the CPU; the
+    # encoder file is written from CPU tensors as well.
+    encoder.cpu()
+    heads.cpu()
     diagnostics = evaluate_outcome_encoder(
         encoder,
         heads,

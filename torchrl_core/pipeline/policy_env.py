@@ -19,7 +19,8 @@ import functools
 from collections.abc import Sequence
 
 import torch
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 from torchrl.envs import (
     CatFrames,
@@ -89,6 +90,7 @@ def make_policy_env(
     seed: int = SEED_OFFSETS["eval"],
     max_episode_steps: int = 300,
     terminate_on_success: bool = True,
+    device: torch.device | str | None = None,
     **env_kwargs,
 ) -> TransformedEnv:
     """A batched Meta-World env ``[num_envs]`` that feeds a Stage-III policy.
@@ -111,6 +113,12 @@ def make_policy_env(
             every demo seed.
         max_episode_steps: episode limit.
         terminate_on_success: end episodes at their first success.
+        device: the device of the batched env (TorchRL's ``SerialEnv(..., device=...)``): the
+            Meta-World envs step on the CPU, and the batched env hands their observations over
+            on ``device`` and sends the actions it receives back to them. The transforms (hence
+            the outcome encoder and the goal table, which are moved there in place) run on
+            ``device``. Use the policy's device, e.g. ``"cuda"`` for a policy on the GPU;
+            ``None``: the envs' own (CPU).
         **env_kwargs: more :func:`~torchrl_core.envs.make_metaworld_env` arguments.
 
     Examples:
@@ -132,6 +140,10 @@ def make_policy_env(
     if not isinstance(num_envs, int) or num_envs < 1:
         raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}.")
     modes = policy_env_obs_modes(cfg, encoder_obs_key)
+    if device is not None:
+        # TorchRL's split for simulators that run on the CPU: CPU sub-envs, and a batched env on
+        # the policy's device that moves observations there and actions back
+        env_kwargs = {"device": "cpu", **env_kwargs}
     factories = [
         functools.partial(
             make_metaworld_env,
@@ -145,7 +157,8 @@ def make_policy_env(
         )
         for j in range(num_envs)
     ]
-    batched = (ParallelEnv if parallel else SerialEnv)(num_envs, factories)
+    batched_kwargs = {} if device is None else {"device": torch.device(device)}
+    batched = (ParallelEnv if parallel else SerialEnv)(num_envs, factories, **batched_kwargs)
     transforms: list[Transform] = [InitTracker()]
     history = list(cfg.obs_keys)
     if cfg.needs_z_t:
@@ -168,10 +181,50 @@ class ChunkSlice(nn.Module):
         return chunk[..., self.start : self.start + self.n, :]
 
 
+def _ordinal(device: torch.device) -> torch.device:
+    if device.type == "cuda" and device.index is None:
+        return torch.device("cuda", torch.cuda.current_device())
+    return device
+
+
+class _OnModuleDevice(TensorDictModuleBase):
+    """Runs ``module`` where its weights are: its inputs go there, its outputs come back.
+
+    A pass-through when the inputs are already on the module's device, as they are in an env
+    from :func:`make_policy_env` with ``device=`` the policy's. Otherwise (e.g. a CPU env and a
+    GPU policy) only the module's ``in_keys`` are copied over, and its ``out_keys`` are copied
+    back to the inputs' device (tensordict synchronises device-to-host copies).
+    """
+
+    def __init__(self, module: TensorDictModuleBase) -> None:
+        super().__init__()
+        self.module = module
+        self.in_keys = list(module.in_keys)
+        self.out_keys = list(module.out_keys)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        weight = next(iter(self.module.parameters()), None)
+        source = tensordict.device
+        if source is None:
+            first = next(
+                (tensordict.get(k) for k in self.in_keys if k in tensordict.keys(True)), None
+            )
+            source = None if first is None else first.device
+        if weight is None or source is None or _ordinal(source) == weight.device:
+            return self.module(tensordict)
+        inputs = tensordict.select(*self.in_keys, strict=False).to(weight.device)
+        outputs = self.module(inputs).select(*self.out_keys, strict=False)
+        return tensordict.update(outputs.to(source))
+
+
 def make_chunk_actor(
     policy: GoalConditionedChunkPolicy, n_obs_steps: int, n_action_steps: int
 ) -> MultiStepActorWrapper:
     """Receding-horizon actor: one chunk every ``n_action_steps`` env steps (and at each reset).
+
+    The policy runs on its own device; give its env the same one (:func:`make_policy_env`'s
+    ``device``) so that nothing is copied here. On another env device, the policy's inputs are
+    copied to its device and the chunk back.
 
     Examples:
         >>> from torchrl_core.pipeline import PolicyConfig, build_policy
@@ -192,7 +245,7 @@ def make_chunk_actor(
         out_keys=["action_chunk_exec"],
     )
     return MultiStepActorWrapper(
-        TensorDictSequential(policy, execute),
+        _OnModuleDevice(TensorDictSequential(policy, execute)),
         n_steps=n_action_steps,
         chunk_keys=["action_chunk_exec"],
         action_keys=["action"],

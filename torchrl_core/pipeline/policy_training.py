@@ -41,6 +41,13 @@ from torchrl_core.modules import (
     load_outcome_encoder,
     make_ema,
 )
+from torchrl_core.pipeline._device import (
+    check_device_name,
+    resolve_device,
+    rng_states,
+    set_rng_states,
+    to_cpu,
+)
 from torchrl_core.pipeline._run_dir import check_resumable, prepare_run_dir
 from torchrl_core.pipeline.evaluation import EvaluationResult, evaluate_policy
 from torchrl_core.pipeline.policy_config import PolicyConfig, build_policy, check_positive_int
@@ -85,6 +92,12 @@ class PolicyTrainingConfig:
         log_every: steps between logged losses; ``checkpoint_every``: epochs between checkpoints.
         logger: TorchRL logger type (``"csv"``, ``"tensorboard"``, ``"wandb"``...) or ``""``.
         seed: seeds the model, the sampler and the evaluation noise.
+        device: where the policy, its EMA, the loss, the optimiser state and the frozen encoder
+            (which caches ``z_t`` once) live and each batch is sent (``"cpu"``, ``"cuda"``,
+            ``"cuda:N"``, ``"mps"``). The demos stay in CPU memory; in the periodic evaluations
+            the Meta-World envs step on the CPU and the batched env hands its observations to
+            the policy on this device. Files are written with CPU tensors; a run may resume on
+            another device (its numbers then differ from an uninterrupted run's).
     """
 
     data: list[str]
@@ -111,11 +124,13 @@ class PolicyTrainingConfig:
     checkpoint_every: int = 10
     logger: str = "csv"
     seed: int = 0
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
         self.data = [
             str(p) for p in ([self.data] if isinstance(self.data, (str, Path)) else self.data)
         ]
+        self.device = check_device_name(self.device)
         if isinstance(self.policy, dict):
             self.policy = PolicyConfig.from_dict(self.policy)
         if self.tasks is not None:
@@ -178,15 +193,25 @@ class PolicyBundle:
     goal_table: dict[int, torch.Tensor] | None
     meta: dict[str, Any]
 
+    @property
+    def device(self) -> torch.device:
+        """Where the policy's weights are (``load_policy(..., map_location=...)``)."""
+        return next(self.policy.parameters()).device
+
     def goal_transform(self) -> GoalPrototypeTransform | None:
         """A fresh transform writing ``z_goal`` (random per episode for ``random_goal``)."""
         return _goal_transform(self.config, self.goal_table, seed=self.meta.get("seed", 0))
 
     def make_env(self, task: str, **kwargs: Any):
-        """:func:`~torchrl_core.pipeline.make_policy_env` for this policy."""
+        """:func:`~torchrl_core.pipeline.make_policy_env` for this policy.
+
+        The batched env hands its observations over on the policy's :attr:`device` (the
+        Meta-World envs themselves step on the CPU) unless ``device=`` says otherwise.
+        """
         task = resolve_task_name(task)
         if task not in self.tasks:
             raise ValueError(f"this policy was trained on {self.tasks}, not on {task!r}.")
+        kwargs.setdefault("device", _env_device(self.device))
         return make_policy_env(
             task,
             self.config,
@@ -335,11 +360,17 @@ def _prepare_frames(
     return out
 
 
+def _env_device(device: torch.device) -> torch.device | None:
+    """The ``device`` a policy on ``device`` asks of its batched env (``None``: the CPU envs' own)."""
+    return None if device.type == "cpu" else device
+
+
 # ----------------------------------------------------------------------------- files
 
 
-# ``epochs`` fixes the length of the cosine schedule, so a resumed run must keep it.
-_RESUME_MAY_CHANGE = {"max_minutes", "log_every", "checkpoint_every", "logger"}
+# ``epochs`` fixes the length of the cosine schedule, so a resumed run must keep it; the device
+# may change (a run started on a GPU resumes on a CPU and vice versa).
+_RESUME_MAY_CHANGE = {"max_minutes", "log_every", "checkpoint_every", "logger", "device"}
 
 
 def _save_policy_file(
@@ -359,16 +390,17 @@ def _save_policy_file(
             "format": POLICY_FORMAT,
             "format_version": POLICY_FORMAT_VERSION,
             "policy_config": cfg.policy.to_dict(),
-            "state_dict": policy.state_dict(),
+            # CPU tensors: the file loads on any machine, even with a plain torch.load
+            "state_dict": to_cpu(policy.state_dict()),
             "tasks": tasks,
             "encoder": None
             if encoder is None
             else {
                 "config": enc_cfg.to_dict(),
-                "state_dict": encoder.state_dict(),
+                "state_dict": to_cpu(encoder.state_dict()),
                 "fingerprint": encoder_fingerprint(encoder),
             },
-            "goal_table": table,
+            "goal_table": to_cpu(table),
             "seed": cfg.seed,
             "training": cfg.to_dict(),
             "versions": {"torch": torch.__version__, "torchrl": torchrl.__version__},
@@ -380,6 +412,10 @@ def _save_policy_file(
 
 def load_policy(path: str | Path, map_location: Any = "cpu") -> PolicyBundle:
     """Reads a ``policy.pt`` written by :func:`train_policy` (no refitting, no other file).
+
+    The policy, the encoder and the goal table are put where ``map_location`` (as in
+    :func:`torch.load`) puts the file's tensors: the CPU by default, wherever the policy was
+    trained; ``map_location="cuda"`` for a GPU.
 
     Raises:
         FileNotFoundError: no file at ``path``.
@@ -403,15 +439,17 @@ def load_policy(path: str | Path, map_location: Any = "cpu") -> PolicyBundle:
             f"reads version {POLICY_FORMAT_VERSION}."
         )
     cfg = PolicyConfig.from_dict(state["policy_config"])
+    # where map_location put the tensors (a str, a device, a dict or a function)
+    device = next(iter(state["state_dict"].values())).device
     policy, _ = build_policy(cfg)
     policy.load_state_dict(state["state_dict"])
-    policy.eval()
+    policy.to(device).eval()
     encoder = obs_key = None
     if state["encoder"] is not None:
         enc_cfg = OutcomeEncoderConfig.from_dict(state["encoder"]["config"])
         encoder = enc_cfg.build_encoder()
         encoder.load_state_dict(state["encoder"]["state_dict"])
-        encoder.eval().requires_grad_(False)
+        encoder.to(device).eval().requires_grad_(False)
         obs_key = enc_cfg.obs_key
     meta = {
         k: v
@@ -439,10 +477,13 @@ def _evaluate_tasks(
     encoder: nn.Module | None,
     encoder_obs_key: str | None,
     table: dict[int, torch.Tensor] | None,
+    device: torch.device,
 ) -> dict[str, dict[str, int]]:
     actor = make_chunk_actor(bundle_policy, cfg.policy.n_obs_steps, cfg.policy.n_action_steps)
     results = {}
     for task in tasks:
+        # the batched env on the policy's device: the envs step on the CPU, the transforms (the
+        # encoder, already there) and the actor on the device, the actions go back to the envs
         env = make_policy_env(
             task,
             cfg.policy,
@@ -452,6 +493,7 @@ def _evaluate_tasks(
             num_envs=min(cfg.eval_envs, cfg.eval_episodes),
             seed=PERIODIC_EVAL_SEED,
             max_episode_steps=cfg.eval_max_steps,
+            device=_env_device(device),
         )
         try:
             res = evaluate_policy(
@@ -498,6 +540,7 @@ def train_policy(
         >>> result.evaluations[-1]["tasks"]["drawer-open"]  # doctest: +SKIP
         {'successes': 17, 'episodes': 20}
     """
+    device = resolve_device(cfg.device)  # before touching the run folder: fail early
     out = Path(cfg.out)
     checkpoint_path = prepare_run_dir(
         out, resume=resume, overwrite=overwrite, marker="policy_config.json", what="policy"
@@ -512,6 +555,8 @@ def train_policy(
         cfg.encoder if (pcfg.needs_z_t or pcfg.goal_source == "prototype") else None
     )
     encoder_obs_key = enc_cfg.obs_key if enc_cfg is not None else None
+    if encoder is not None:
+        encoder.to(device)  # z_t is cached on the device (OutcomeEmbeddingTransform follows it)
     if encoder is not None and pcfg.goal_source != "text" and enc_cfg.embed_dim != pcfg.goal_dim:
         raise ValueError(
             f"the encoder's embed_dim is {enc_cfg.embed_dim} but the policy's goal_dim is "
@@ -539,6 +584,8 @@ def train_policy(
     total_steps = steps_per_epoch * cfg.epochs
 
     policy, loss_module = build_policy(pcfg, normalizer)
+    policy.to(device)  # the fitted normalisers are buffers: they move with it
+    loss_module.to(device)
     optimizer = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     from diffusers.optimization import get_cosine_schedule_with_warmup
 
@@ -547,7 +594,9 @@ def train_policy(
 
     step, elapsed, evaluations, logger_state = 0, 0.0, [], None
     if checkpoint_path is not None:
-        state = torch.load(checkpoint_path, weights_only=False)
+        # CPU tensors in the file; load_state_dict copies them onto the modules' device, and
+        # the optimiser moves its state to its parameters' device
+        state = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
         check_resumable(state["config"], cfg.to_dict(), checkpoint_path, _RESUME_MAY_CHANGE)
         policy.load_state_dict(state["policy"])
         if ema is not None:
@@ -555,7 +604,7 @@ def train_policy(
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         buffer.load_state_dict(state["buffer"])
-        torch.set_rng_state(state["torch_rng"])
+        set_rng_states(state, device)
         step, elapsed = state["step"], state["seconds"]
         evaluations, logger_state = state["evaluations"], state.get("logger")
         torchrl_logger.info(f"Resuming Stage III from step {step} ({checkpoint_path})")
@@ -578,12 +627,12 @@ def train_policy(
             {
                 "step": step,
                 "seconds": elapsed,
-                "policy": policy.state_dict(),
-                "ema": None if ema is None else ema.state_dict(),
-                "optimizer": optimizer.state_dict(),
+                "policy": to_cpu(policy.state_dict()),
+                "ema": None if ema is None else to_cpu(ema.state_dict()),
+                "optimizer": to_cpu(optimizer.state_dict()),
                 "scheduler": scheduler.state_dict(),
                 "buffer": buffer.state_dict(),
-                "torch_rng": torch.get_rng_state(),
+                **rng_states(device),
                 "evaluations": evaluations,
                 "logger": logger.state_dict()
                 if logger is not None and hasattr(logger, "state_dict")
@@ -594,7 +643,9 @@ def train_policy(
         )
 
     def run_evaluation(epoch: int) -> None:
-        per_task = _evaluate_tasks(eval_policy(), cfg, tasks, encoder, encoder_obs_key, table)
+        per_task = _evaluate_tasks(
+            eval_policy(), cfg, tasks, encoder, encoder_obs_key, table, device
+        )
         successes = sum(r["successes"] for r in per_task.values())
         episodes = sum(r["episodes"] for r in per_task.values())
         record = {
@@ -625,6 +676,8 @@ def train_policy(
     while step < total_steps and (budget is None or elapsed < budget):
         policy.train()
         batch = buffer.sample()
+        if device.type != "cpu":
+            batch = batch.to(device, non_blocking=True)  # host to device: safe without a sync
         metrics = loss_module(policy.loss_inputs(batch))
         loss_keys = loss_keys or [k for k in metrics.keys() if k.startswith("loss_")]
         total = sum(metrics[k] for k in loss_keys)

@@ -33,6 +33,7 @@ from tqdm.auto import tqdm
 from torchrl_core._io import atomic_write_text
 from torchrl_core.data import DemonstratorConfig, ObservationConfig, generate_task_datasets
 from torchrl_core.envs.tasks import TASK_GROUPS, resolve_task_name
+from torchrl_core.pipeline._device import check_device_name, resolve_device
 from torchrl_core.pipeline.policy_config import BACKBONE_NAMES, GOAL_METHODS, PolicyConfig
 from torchrl_core.pipeline.results import CellResult, write_report
 
@@ -133,6 +134,10 @@ class StudyConfig:
         multi_task: one policy over all tasks per (method, seed) instead of one per task.
         settings: the ablation rows (default: one ``default`` setting).
         paper_reference: the paper's reported numbers ``{method: {group_or_task: percent}}``.
+        device: where Stage I and Stage III train and the policies are evaluated (``"cpu"``,
+            ``"cuda"``, ``"cuda:N"``, ``"mps"``; the Meta-World envs always step on the CPU).
+            Checked when a run starts, so a ``"cuda"`` config still loads on a CPU-only
+            machine; a study may resume on another device (CLI: ``--device``).
     """
 
     name: str
@@ -151,8 +156,10 @@ class StudyConfig:
     multi_task: bool = False
     settings: list[StudySetting] = field(default_factory=lambda: [StudySetting()])
     paper_reference: dict[str, dict[str, float]] | None = None
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
+        self.device = check_device_name(self.device)
         tasks: list[str] = []
         for name in self.tasks:
             group = TASK_GROUPS.get(str(name).lower().replace("-", "_"))
@@ -321,7 +328,10 @@ class _Runner:
             self._untrained_encoder(s1, demos, path)
         else:
             cfg = OutcomeTrainingConfig(
-                data=[str(demos)], out=str(folder), tasks=self.cfg.tasks, **s1
+                data=[str(demos)],
+                out=str(folder),
+                tasks=self.cfg.tasks,
+                **({"device": self.cfg.device} | s1),
             )
             train_outcome_encoder(
                 cfg,
@@ -409,7 +419,7 @@ class _Runner:
             encoder=None if encoder is None else str(encoder),
             prototypes=None if prototypes is None else str(prototypes),
             seed=cell.seed,
-            **s3,
+            **({"device": self.cfg.device} | s3),
         )
         start = time.perf_counter()
         run_dir = folder / "run"
@@ -420,7 +430,7 @@ class _Runner:
             progress=self.progress,
         )
         timings["stage3"] = time.perf_counter() - start
-        bundle = load_policy(trained.policy_path)
+        bundle = load_policy(trained.policy_path, map_location=resolve_device(train_cfg.device))
         start = time.perf_counter()
         cells = []
         for task in bundle.tasks:
@@ -495,7 +505,10 @@ def run_study(
     wanted = cfg.to_dict()
     if config_file.is_file():
         saved = json.loads(config_file.read_text())
-        if saved != json.loads(json.dumps(wanted)):
+        # the device is not part of a study's identity: a study may resume on another one
+        saved.pop("device", None)
+        same = {k: v for k, v in json.loads(json.dumps(wanted)).items() if k != "device"}
+        if saved != same:
             raise ValueError(
                 f"{out} holds a study with another config; use another folder (or delete it)."
             )
@@ -551,7 +564,8 @@ def _report_header(
         f"- cells: {done} of {total}; tasks: {', '.join(cfg.tasks)}; methods: "
         f"{', '.join(cfg.methods)}; seeds: {cfg.seeds}; observation: {cfg.obs}",
         f"- machine: {platform.machine()}, {torch.get_num_threads()} torch threads, "
-        f"{platform.python_implementation()} {platform.python_version()}, torch {torch.__version__}",
+        f"{platform.python_implementation()} {platform.python_version()}, torch {torch.__version__}, "
+        f"device {cfg.device}",
         f"- wall time of this invocation: {wall:.0f} s (cells already finished are read, not rerun)",
         "- time by stage over the cells' own runs (s): "
         + ", ".join(f"{k} {v:.0f}" for k, v in seconds.items()),
