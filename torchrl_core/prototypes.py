@@ -83,6 +83,29 @@ class GoalPrototypeFit:
         selected: the selected clusters' indices into ``cluster_sizes`` order, i.e.
             ``(0, ..., k - 1)`` (``"random"``: the index of the chosen embedding).
         method, num_clusters, top_k: the settings actually used.
+
+    Examples:
+        Seven embeddings on three axes, in clusters of 4, 2 and 1:
+
+        >>> import torch
+        >>> z = torch.eye(3)[[0] * 4 + [1] * 2 + [2]]
+        >>> fit = fit_goal_prototype(z, num_clusters=3, top_k=2)
+        >>> fit.cluster_sizes, fit.selected, fit.selected_sizes
+        ((4, 2, 1), (0, 1), (4, 2))
+        >>> fit.centres  # the two biggest clusters' centres
+        tensor([[1., 0., 0.],
+                [0., 1., 0.]])
+        >>> fit.prototype  # their normalised mean (equation 5)
+        tensor([0.7071, 0.7071, 0.0000])
+
+        The baselines of Table 4 report their one prototype the same way:
+
+        >>> mean = fit_goal_prototype(z, method="mean")
+        >>> mean.cluster_sizes, mean.centres.shape
+        ((7,), torch.Size([1, 3]))
+        >>> pick = fit_goal_prototype(z, method="random", seed=0)
+        >>> torch.equal(pick.prototype, z[pick.selected[0]]), pick.selected_sizes
+        (True, (1,))
     """
 
     prototype: torch.Tensor

@@ -46,11 +46,29 @@ class ChunkWindowBuffer:
         seed: seed of the sampler.
 
     Examples:
-        >>> buf = ChunkWindowBuffer([DemoDataset("data/demos/drawer-open-v3/robot")],
-        ...                         obs_keys=("agent_pos",), horizon=16)  # doctest: +SKIP
-        >>> batch = buf.sample()  # doctest: +SKIP
-        >>> batch["observation", "agent_pos"].shape, batch["action_chunk"].shape  # doctest: +SKIP
-        (torch.Size([64, 2, 9]), torch.Size([64, 16, 4]))
+        With robot demos on disk, ``ChunkWindowBuffer([DemoDataset(".../drawer-open-v3/robot")],
+        obs_keys=("agent_pos",), horizon=16)``; here two in-memory episodes of 5 steps, the
+        episode ends marked by ``("next", "done")``:
+
+        >>> from tensordict import TensorDict
+        >>> done = torch.zeros(10, 1, dtype=torch.bool)
+        >>> done[[4, 9]] = True
+        >>> steps = TensorDict({"agent_pos": torch.randn(10, 9), "action": torch.rand(10, 4),
+        ...                     "task_id": torch.full((10,), 18), "next": {"done": done}},
+        ...                    batch_size=[10])
+        >>> buf = ChunkWindowBuffer([steps], obs_keys=("agent_pos",), horizon=4, batch_size=8)
+        >>> batch = buf.sample()
+        >>> batch["observation", "agent_pos"].shape, batch["action_chunk"].shape
+        (torch.Size([8, 2, 9]), torch.Size([8, 4, 4]))
+        >>> batch["action_is_pad"].shape, batch["task_id"].unique().tolist()
+        (torch.Size([8, 4]), [18])
+
+        Action-free demos cannot train a policy:
+
+        >>> ChunkWindowBuffer([steps.exclude("action")], obs_keys=("agent_pos",))
+        Traceback (most recent call last):
+        ...
+        KeyError: "The datasets have no 'action': Stage III trains on robot demos (kind 'robot'), not on action-free ones."
     """
 
     def __init__(

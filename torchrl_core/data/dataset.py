@@ -51,15 +51,48 @@ _DATA = "data"
 
 
 class DatasetFormatError(ValueError):
-    """A path does not hold a torchrl_core demo dataset of a readable format version."""
+    """A path does not hold a torchrl_core demo dataset of a readable format version.
+
+    A :class:`ValueError`, raised by :func:`read_metadata` (hence by
+    :class:`DemoDataset`) on a folder that is not a dataset, or of another format version.
+
+    Examples:
+        >>> import shutil, tempfile
+        >>> folder = tempfile.mkdtemp()  # an empty folder: no metadata.json, no data/
+        >>> read_metadata(folder)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchrl_core.data.dataset.DatasetFormatError: ... is not a torchrl_core demo dataset: ...
+        >>> issubclass(DatasetFormatError, ValueError)
+        True
+        >>> shutil.rmtree(folder)
+    """
 
 
 def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
     """Reads and validates ``<path>/metadata.json``.
 
+    Returns:
+        The metadata, with the ``"format"`` and ``"format_version"`` entries.
+
     Raises:
         FileNotFoundError: the path does not exist.
         DatasetFormatError: the path holds something else, or another format version.
+
+    Examples:
+        >>> import shutil, tempfile
+        >>> from pathlib import Path
+        >>> root = Path(tempfile.mkdtemp())
+        >>> steps = TensorDict({"state": torch.zeros(3, 2), "episode": torch.zeros(3)}, [3])
+        >>> path = write_demo_dataset(root / "demos", steps, {"task": "reach-v3"})
+        >>> meta = read_metadata(path)
+        >>> meta["format"] == FORMAT_NAME, meta["format_version"] == FORMAT_VERSION, meta["task"]
+        (True, True, 'reach-v3')
+        >>> read_metadata(root / "missing")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        FileNotFoundError: No demo dataset at ...missing: the path does not exist.
+        >>> shutil.rmtree(root)
     """
     path = Path(path)
     if not path.exists():
@@ -118,6 +151,31 @@ def write_demo_dataset(
     Raises:
         FileExistsError: ``path`` exists and ``overwrite`` is false, or it holds something that
             is not a torchrl_core dataset.
+        ValueError: ``episodes`` has not exactly one batch dimension.
+
+    Examples:
+        Two episodes (of 3 and 2 steps) of an action-free dataset; the ``episode_starts`` and
+        ``episode_lengths`` entries are what :class:`DemoDataset` reads to split episodes:
+
+        >>> import shutil, tempfile
+        >>> from pathlib import Path
+        >>> root = Path(tempfile.mkdtemp())
+        >>> steps = TensorDict({"state": torch.randn(5, 3),
+        ...                     "episode": torch.tensor([0, 0, 0, 1, 1])}, batch_size=[5])
+        >>> meta = {"task": "reach-v3", "kind": "action_free", "num_episodes": 2,
+        ...         "episode_starts": [0, 3], "episode_lengths": [3, 2]}
+        >>> path = write_demo_dataset(root / "reach-v3" / "action_free", steps, meta)
+        >>> sorted(p.name for p in path.iterdir())
+        ['data', 'metadata.json']
+        >>> DemoDataset(path).episode(1)["episode"].tolist()
+        [1, 1]
+        >>> write_demo_dataset(path, steps, meta)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        FileExistsError: ... already exists; pass overwrite=True (CLI: --overwrite) to replace it.
+        >>> path == write_demo_dataset(path, steps, meta, overwrite=True)
+        True
+        >>> shutil.rmtree(root)
     """
     path = Path(path)
     if path.exists():
@@ -152,7 +210,22 @@ def write_demo_dataset(
 
 
 def find_demo_datasets(root: str | os.PathLike) -> list[Path]:
-    """All dataset folders under ``root`` (searched recursively), sorted."""
+    """All dataset folders under ``root`` (searched recursively), sorted.
+
+    A folder counts when its ``metadata.json`` names the torchrl_core format (any version).
+
+    Examples:
+        >>> import shutil, tempfile
+        >>> from pathlib import Path
+        >>> root = Path(tempfile.mkdtemp())
+        >>> steps = TensorDict({"state": torch.zeros(2, 3), "episode": torch.zeros(2)}, [2])
+        >>> for kind in ("robot", "failed"):
+        ...     _ = write_demo_dataset(root / "reach-v3" / kind, steps, {"kind": kind})
+        >>> (root / "notes").mkdir()  # not a dataset: ignored
+        >>> [p.relative_to(root).as_posix() for p in find_demo_datasets(root)]
+        ['reach-v3/failed', 'reach-v3/robot']
+        >>> shutil.rmtree(root)
+    """
     root = Path(root)
     return sorted(p.parent for p in root.rglob(_METADATA) if _is_demo_dataset(p.parent))
 
@@ -173,11 +246,25 @@ class DemoDataset(BaseDatasetExperienceReplay):
         transform: a TorchRL transform applied at sample time.
 
     Examples:
-        >>> ds = DemoDataset("data/demos/drawer-open-v3/robot", batch_size=32)  # doctest: +SKIP
-        >>> ds.metadata["kind"], ds.num_episodes  # doctest: +SKIP
-        ('robot', 10)
-        >>> ds.sample()["point_cloud"].shape  # doctest: +SKIP
-        torch.Size([32, 512, 3])
+        Datasets are written by :func:`~torchrl_core.data.generate_demo_dataset` (``torchrl-core
+        generate``), e.g. ``DemoDataset("data/demos/drawer-open-v3/robot", batch_size=32)``;
+        here a tiny one is written by hand:
+
+        >>> import shutil, tempfile
+        >>> from pathlib import Path
+        >>> root = Path(tempfile.mkdtemp())
+        >>> steps = TensorDict({"state": torch.randn(5, 18),
+        ...                     "episode": torch.tensor([0, 0, 0, 1, 1])}, batch_size=[5])
+        >>> meta = {"task": "reach-v3", "kind": "action_free", "num_episodes": 2,
+        ...         "episode_starts": [0, 3], "episode_lengths": [3, 2]}
+        >>> ds = DemoDataset(write_demo_dataset(root / "demos", steps, meta), batch_size=4)
+        >>> ds.kind, ds.num_episodes, len(ds)
+        ('action_free', 2, 5)
+        >>> ds.sample()["state"].shape
+        torch.Size([4, 18])
+        >>> [len(episode) for episode in ds.episodes()]
+        [3, 2]
+        >>> shutil.rmtree(root)
     """
 
     def __init__(

@@ -38,6 +38,23 @@ class DemonstratorConfig:
         stop_range: per-episode step at which the demonstrator stops, drawn uniformly
             (``stopped``); it then holds still for ``hold_steps`` steps and the episode ends.
         hold_steps: steps of standing still after stopping (``stopped``).
+
+    Raises:
+        ValueError: an unknown ``kind``, or a range whose low is above its high (or, for
+            ``speed_range``, not positive).
+
+    Examples:
+        A demonstrator that stops at step 20 and stands still 5 steps, so its episodes last 25:
+
+        >>> cfg = DemonstratorConfig("stopped", stop_range=(20, 20), hold_steps=5)
+        >>> ScriptedDemonstrator("reach", cfg).horizon(max_episode_steps=300)
+        25
+        >>> DemonstratorConfig("perturbed").to_dict()["speed_range"]
+        (0.5, 0.9)
+        >>> DemonstratorConfig("random")
+        Traceback (most recent call last):
+        ...
+        ValueError: Unknown demonstrator 'random'; accepted: expert, perturbed, stopped.
     """
 
     kind: Literal["expert", "perturbed", "stopped"] = "expert"

@@ -63,7 +63,21 @@ _DEFAULT_DEMONSTRATOR = {"robot": "expert", "action_free": "expert", "failed": "
 
 @dataclass
 class ObservationConfig:
-    """Observation settings of a dataset (the :func:`make_metaworld_env` arguments)."""
+    """Observation settings of a dataset (the :func:`make_metaworld_env` arguments).
+
+    Validated at construction, so that bad settings fail before any worker starts.
+
+    Examples:
+        >>> cfg = ObservationConfig(obs=("state",))
+        >>> cfg.obs, cfg.num_points
+        (('state',), 512)
+        >>> cfg.env_kwargs()["obs"]  # the demonstrators read the raw state
+        ('state', 'full_state')
+        >>> ObservationConfig(camera="top")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: Unknown camera 'top'; Meta-World has: topview, corner, ...
+    """
 
     obs: tuple[str, ...] = ("point_cloud", "agent_pos", "state")
     num_points: int = 512
@@ -112,6 +126,17 @@ class DemoSpec:
         demonstrator: demonstrator config (default: the expert, or ``stopped`` for failed demos).
         max_episode_steps: horizon of one episode (<= 500).
         max_attempts: give up after this many seeds (default ``3 * num_episodes + 10``).
+
+    Examples:
+        >>> spec = DemoSpec("reach", "failed", 4)
+        >>> spec.task, spec.demonstrator.kind, spec.max_attempts
+        ('reach-v3', 'stopped', 22)
+        >>> spec.first_seed == SEED_OFFSETS["failed"]  # failed demos get their own seeds
+        True
+        >>> DemoSpec("reach", "expert", 4)
+        Traceback (most recent call last):
+        ...
+        ValueError: Unknown demo kind 'expert'; accepted: robot, action_free, failed.
     """
 
     task: str
@@ -334,10 +359,39 @@ def generate_demo_dataset(
 ) -> Path:
     """Generates the episodes of ``spec`` and writes them as a dataset folder at ``path``.
 
-    The target is checked before any work starts, and written atomically at the end.
+    The target is checked before any work starts, and written atomically at the end. The
+    metadata records the settings, the kept and rejected seeds, the episode boundaries and
+    the package versions.
+
+    Args:
+        spec: what to generate.
+        path: the dataset folder to create.
+
+    Keyword Args:
+        workers, progress: as in :func:`generate_demos`.
+        overwrite: replace an existing dataset at ``path`` (see :func:`write_demo_dataset`).
 
     Returns:
         The dataset path; load it with :class:`~torchrl_core.data.DemoDataset`.
+
+    Raises:
+        FileExistsError: ``path`` exists and ``overwrite`` is false.
+        RuntimeError: as in :func:`generate_demos`.
+
+    Examples:
+        One action-free demo of reach, state observations only:
+
+        >>> import shutil, tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_core.data import DemoDataset
+        >>> root = Path(tempfile.mkdtemp())
+        >>> spec = DemoSpec("reach", "action_free", 1, observation=ObservationConfig(obs=("state",)))
+        >>> ds = DemoDataset(generate_demo_dataset(spec, root / "demos", progress=False))
+        >>> ds.kind, ds.num_episodes, ds.metadata["seeds"]
+        ('action_free', 1, [1000000])
+        >>> "action" in ds.data.keys(), bool(ds.data["next", "success"][-1])  # no actions; success
+        (False, True)
+        >>> shutil.rmtree(root)
     """
     path = Path(path)
     if path.exists() and not overwrite:
@@ -395,7 +449,12 @@ def _check_same_settings(spec: DemoSpec, path: Path) -> None:
 
 
 def default_dataset_path(root: str | os.PathLike, task: str, kind: str) -> Path:
-    """``<root>/<task>/<kind>``: where the CLI puts each dataset."""
+    """``<root>/<task>/<kind>``: where the CLI puts each dataset (``task`` in its ``-v3`` name).
+
+    Examples:
+        >>> default_dataset_path("data/demos", "drawer-open", "robot").as_posix()
+        'data/demos/drawer-open-v3/robot'
+    """
     return Path(root) / resolve_task_name(task) / kind
 
 
@@ -432,6 +491,36 @@ def generate_task_datasets(
 
     Returns:
         kind -> dataset path, for the kinds with a positive count.
+
+    Raises:
+        FileExistsError: a dataset to generate exists already (checked before generating
+            anything) and neither ``overwrite`` nor ``resume`` is set, or, with ``resume``, it
+            was generated with other settings.
+
+    Examples:
+        One robot demo and one failed demo of reach:
+
+        >>> import shutil, tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_core.data import DemoDataset
+        >>> root = Path(tempfile.mkdtemp())
+        >>> obs = ObservationConfig(obs=("state",))
+        >>> paths = generate_task_datasets("reach", root, {"robot": 1, "failed": 1},
+        ...                                observation=obs, max_episode_steps=100, progress=False)
+        >>> {kind: path.relative_to(root).as_posix() for kind, path in paths.items()}
+        {'robot': 'reach-v3/robot', 'failed': 'reach-v3/failed'}
+        >>> robot, failed = DemoDataset(paths["robot"]), DemoDataset(paths["failed"])
+        >>> "action" in robot.data.keys(), "action" in failed.data.keys()
+        (True, False)
+        >>> bool(robot.data["next", "success"].any()), bool(failed.data["next", "success"].any())
+        (True, False)
+
+        Running it again keeps complete datasets with ``resume=True`` (nothing is generated):
+
+        >>> generate_task_datasets("reach", root, {"robot": 1, "failed": 1}, observation=obs,
+        ...                        max_episode_steps=100, progress=False, resume=True) == paths
+        True
+        >>> shutil.rmtree(root)
     """
     observation = observation or ObservationConfig()
     visual = action_free_observation or observation

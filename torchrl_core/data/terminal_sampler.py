@@ -91,7 +91,32 @@ def build_outcome_frames(
         success, 1 non-terminal, 2 terminal of a failure).
 
     Raises:
-        ValueError: ``window`` < 1 or longer than an episode; no dataset; missing ``obs_key``.
+        ValueError: ``window`` < 1 or longer than an episode; no dataset.
+        KeyError: a dataset without ``obs_key``.
+
+    Examples:
+        A successful and a failed demo of 4 steps each (5 observations each, the final
+        ``("next", "state")`` included), with a terminal window of ``w = 2``:
+
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> def demo(episode, success, num_steps=4, task=18):  # observation = time index
+        ...     obs = torch.arange(num_steps + 1.0).unsqueeze(-1)
+        ...     return TensorDict({"state": obs[:-1], "next": {"state": obs[1:]},
+        ...                        "episode": torch.full((num_steps,), episode),
+        ...                        "task_id": torch.full((num_steps,), task),
+        ...                        "episode_success": torch.full((num_steps,), success)},
+        ...                       batch_size=[num_steps])
+        >>> frames = build_outcome_frames([torch.cat([demo(0, True), demo(1, False)])], "state",
+        ...                               window=2)
+        >>> frames.shape
+        torch.Size([10])
+        >>> frames["category"]  # 0 terminal of a success, 1 non-terminal, 2 terminal of a failure
+        tensor([1, 1, 1, 0, 0, 1, 1, 1, 2, 2])
+        >>> frames["time_to_goal"][:5].squeeze(-1)  # equation 3, successful demo
+        tensor([1.0000, 0.7500, 0.5000, 0.2500, 0.0000])
+        >>> frames["ttg_valid"].squeeze(-1).tolist() == [True] * 5 + [False] * 5
+        True
     """
     if not isinstance(window, int) or window < 1:
         raise ValueError(f"window (w) must be a positive integer, got {window!r}.")
@@ -169,12 +194,49 @@ class TerminalContrastiveSampler(Sampler):
 
     Keyword Args:
         num_negatives: ``M``, negatives per anchor.
-        negative_mix: relative weight of each of :data:`NEGATIVE_SOURCES`.
+        negative_mix: relative weight of each of :data:`NEGATIVE_SOURCES`; default
+            ``{"non_terminal": 0.5, "failed_terminal": 0.25, "other_task_terminal": 0.25}``.
+        num_step_frames: ``K``, frames of any kind per sample for the auxiliary heads.
         seed: seed of the sampler's own generator (its state is in :meth:`state_dict`).
 
     Raises:
         ValueError: no successful demo, an unknown source, or ``M`` larger than the negatives
             available to some task.
+
+    Examples:
+        One task with a successful and a failed demo (see :func:`build_outcome_frames`); the
+        sampler in a plain TorchRL replay buffer over the frames:
+
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> def demo(episode, success, num_steps=4, task=18):  # observation = time index
+        ...     obs = torch.arange(num_steps + 1.0).unsqueeze(-1)
+        ...     return TensorDict({"state": obs[:-1], "next": {"state": obs[1:]},
+        ...                        "episode": torch.full((num_steps,), episode),
+        ...                        "task_id": torch.full((num_steps,), task),
+        ...                        "episode_success": torch.full((num_steps,), success)},
+        ...                       batch_size=[num_steps])
+        >>> from torchrl.data import ReplayBuffer, TensorStorage
+        >>> frames = build_outcome_frames([torch.cat([demo(0, True), demo(1, False)])], "state",
+        ...                               window=2)
+        >>> sampler = TerminalContrastiveSampler(frames, num_negatives=4, seed=0)
+        >>> rb = ReplayBuffer(storage=TensorStorage(frames), sampler=sampler, batch_size=8)
+        >>> rows, info = rb.sample(return_info=True)
+        >>> rows.shape  # [anchor, positive, M negatives, K step frames]
+        torch.Size([8, 7])
+        >>> bool((rows["category"][:, :2] == 0).all())  # anchors, positives: terminal windows
+        True
+        >>> bool((rows["category"][:, 2:6] != 0).all())  # negatives: never one of them
+        True
+        >>> info["negative_source"].shape
+        torch.Size([8, 4])
+
+        Asking for more negatives than a task has is an error:
+
+        >>> TerminalContrastiveSampler(frames, num_negatives=9)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: num_negatives M=9 is larger than the 8 negatives available to task_id 18 ...
     """
 
     def __init__(
@@ -318,6 +380,26 @@ class ContrastiveBatchTransform(Transform):
     ``[B, M, ...]``, ``"task_id"`` ``[B]``, ``("step", key)``, ``"time_to_goal"``, ``"ttg_valid"``,
     ``"is_terminal"`` ``[B, 1]`` (``[B, K, ...]`` and ``[B, K, 1]`` when ``num_step_frames`` K > 1). (The source of each negative is in the sample info:
     ``rb.sample(return_info=True)[1]["negative_source"]``.)
+
+    Args:
+        obs_key: the observation key of the frames.
+        num_step_frames: ``K``, the step frames at the end of each row (as in the sampler).
+
+    Examples:
+        Two gathered rows of ``2 + M + K`` frames with ``M = 2`` negatives and ``K = 1``:
+
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> rows = TensorDict({"state": torch.randn(2, 5, 3),
+        ...                    "task_id": torch.full((2, 5), 18),
+        ...                    "time_to_goal": torch.rand(2, 5, 1),
+        ...                    "ttg_valid": torch.ones(2, 5, 1, dtype=torch.bool),
+        ...                    "is_terminal": torch.zeros(2, 5, 1)}, batch_size=[2, 5])
+        >>> batch = ContrastiveBatchTransform("state")(rows)
+        >>> batch["anchor", "state"].shape, batch["negatives", "state"].shape
+        (torch.Size([2, 3]), torch.Size([2, 2, 3]))
+        >>> torch.equal(batch["step", "state"], rows["state"][:, -1]), batch["task_id"].tolist()
+        (True, [18, 18])
     """
 
     def __init__(self, obs_key: NestedKey = "point_cloud", num_step_frames: int = 1) -> None:
@@ -360,11 +442,26 @@ def make_terminal_contrastive_buffer(
     """A TorchRL replay buffer yielding Stage-I batches from demo datasets.
 
     Examples:
-        >>> rb = make_terminal_contrastive_buffer([ds_action_free, ds_failed], obs_key="state",
-        ...                                       batch_size=32, num_negatives=8)  # doctest: +SKIP
-        >>> batch = rb.sample()  # doctest: +SKIP
-        >>> batch["negatives", "state"].shape  # doctest: +SKIP
-        torch.Size([32, 8, 18])
+        With :class:`~torchrl_core.data.DemoDataset` s (e.g. the action-free and failed demos of
+        a task) or, as here, in-memory episodes in the same layout:
+
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> def demo(episode, success, num_steps=4, task=18):  # observation = [time index, 0]
+        ...     obs = torch.stack([torch.arange(num_steps + 1.0), torch.zeros(num_steps + 1)], -1)
+        ...     return TensorDict({"state": obs[:-1], "next": {"state": obs[1:]},
+        ...                        "episode": torch.full((num_steps,), episode),
+        ...                        "task_id": torch.full((num_steps,), task),
+        ...                        "episode_success": torch.full((num_steps,), success)},
+        ...                       batch_size=[num_steps])
+        >>> demos = torch.cat([demo(0, True), demo(1, False)])
+        >>> rb = make_terminal_contrastive_buffer([demos], obs_key="state", window=2,
+        ...                                       batch_size=32, num_negatives=4)
+        >>> batch = rb.sample()
+        >>> batch["anchor", "state"].shape, batch["negatives", "state"].shape
+        (torch.Size([32, 2]), torch.Size([32, 4, 2]))
+        >>> bool((batch["anchor", "state"][:, 0] >= 3).all())  # the last w = 2 observations
+        True
     """
     frames = build_outcome_frames(datasets, obs_key, window=window, num_points=num_points)
     sampler = TerminalContrastiveSampler(

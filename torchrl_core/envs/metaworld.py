@@ -82,6 +82,20 @@ class MetaWorldGymEnv(gymnasium.Env):
     - observations are the modes of :data:`OBS_MODES`.
 
     Use :func:`make_metaworld_env` for the TorchRL env; this class is its gymnasium core.
+
+    Examples:
+        >>> env = MetaWorldGymEnv("drawer-open", obs=("state", "agent_pos"), max_episode_steps=2)
+        >>> obs, info = env.reset(seed=0)
+        >>> obs["state"].shape, obs["agent_pos"].shape, info["success"]
+        ((18,), (9,), array(False))
+        >>> np.array_equal(env.reset(seed=0)[0]["state"], obs["state"])  # seeded reset
+        True
+        >>> obs, reward, terminated, truncated, info = env.step(np.zeros(4, dtype=np.float32))
+        >>> terminated, truncated
+        (False, False)
+        >>> env.step(np.zeros(4, dtype=np.float32))[3]  # truncated at max_episode_steps
+        True
+        >>> env.close()
     """
 
     metadata: dict[str, Any] = {"render_modes": []}

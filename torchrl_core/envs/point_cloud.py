@@ -81,7 +81,19 @@ def unproject_depth(
         cam_mat: ``[3, 3]`` (or flat ``[9]``) camera orientation in the world frame.
 
     Returns:
-        ``[H * W, 3]`` float32 world-frame points.
+        ``[H * W, 3]`` float32 world-frame points, in pixel order (row by row).
+
+    Examples:
+        A 2x2 image, 90 degrees of field of view, from a camera 1 m above the world origin
+        looking straight down (identity orientation: the camera looks down ``-z``): every pixel
+        at 1 m of depth lands on the ``z = 0`` plane, the top row at ``+y``:
+
+        >>> depth = np.ones((2, 2), dtype=np.float32)
+        >>> unproject_depth(depth, 90.0, cam_pos=np.array([0.0, 0.0, 1.0]), cam_mat=np.eye(3))
+        array([[-0.5,  0.5,  0. ],
+               [ 0.5,  0.5,  0. ],
+               [-0.5, -0.5,  0. ],
+               [ 0.5, -0.5,  0. ]], dtype=float32)
     """
     rays = _pixel_rays(*depth.shape, fovy_deg)
     return np.ascontiguousarray(_unproject_rows(depth, rays, cam_pos, cam_mat).T)
@@ -105,7 +117,20 @@ def check_crop_box(crop_box: Sequence[Sequence[float]]) -> tuple[tuple[float, fl
 
 
 def crop_points(points: np.ndarray, box: Sequence[Sequence[float]]) -> np.ndarray:
-    """Boolean mask of the points inside the axis-aligned ``box`` ``((x0, x1), (y0, y1), (z0, z1))``."""
+    """Boolean mask of the points inside the axis-aligned ``box`` ``((x0, x1), (y0, y1), (z0, z1))``.
+
+    The bounds are inclusive. ``points`` is ``[N, 3]``; the mask is ``[N]``.
+
+    Examples:
+        With the Meta-World workspace box: a point above the table, one on the table top
+        (``z = 0``, below ``z0 = 0.005``) and one beyond ``x1 = 0.6``:
+
+        >>> pts = np.array([[0.0, 0.5, 0.1], [0.0, 0.5, 0.0], [1.0, 0.5, 0.1]], dtype=np.float32)
+        >>> crop_points(pts, DEFAULT_CROP_BOX)
+        array([ True, False, False])
+        >>> pts[crop_points(pts, DEFAULT_CROP_BOX)].shape
+        (1, 3)
+    """
     return _crop_mask(points.T, box)
 
 

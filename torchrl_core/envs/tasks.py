@@ -127,12 +127,36 @@ def resolve_task_name(task: str) -> str:
 
 
 def task_id(task: str) -> int:
-    """The index of ``task`` in :data:`ALL_TASKS`, used as the ``"task_id"`` entry."""
+    """The index of ``task`` in :data:`ALL_TASKS`, used as the ``"task_id"`` entry.
+
+    Raises:
+        ValueError: ``task`` is not a Meta-World v3 task (see :func:`resolve_task_name`).
+
+    Examples:
+        >>> task_id("drawer-open")
+        18
+        >>> ALL_TASKS[task_id("drawer-open-v3")]
+        'drawer-open-v3'
+        >>> task_id("drawer-opn")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: Unknown Meta-World task 'drawer-opn'. Did you mean drawer-open-v3, ...
+    """
     return ALL_TASKS.index(resolve_task_name(task))
 
 
 def task_group(task: str) -> str:
-    """The difficulty group (``easy``, ``medium``, ``hard`` or ``very_hard``) of ``task``."""
+    """The difficulty group (``easy``, ``medium``, ``hard`` or ``very_hard``) of ``task``.
+
+    Raises:
+        ValueError: ``task`` is not a Meta-World v3 task (see :func:`resolve_task_name`).
+
+    Examples:
+        >>> task_group("drawer-open"), task_group("pick-place-v3"), task_group("stick-pull")
+        ('easy', 'hard', 'very_hard')
+        >>> sorted(TASK_GROUPS) == sorted({task_group(t) for t in ALL_TASKS})
+        True
+    """
     name = resolve_task_name(task)
     for group, tasks in TASK_GROUPS.items():
         if name in tasks:

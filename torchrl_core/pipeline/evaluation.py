@@ -36,6 +36,19 @@ class EvaluationResult:
         seconds: wall time of the rollouts.
         episodes_per_second: throughput.
         per_episode: success of each episode, in order (round by round, env by env).
+
+    Examples:
+        What :func:`evaluate_policy` returns for 4 episodes of which 3 succeed (the steps are
+        those of the successful ones only):
+
+        >>> import json
+        >>> result = EvaluationResult(episodes=4, successes=3, success_rate=0.75,
+        ...                           steps_to_success=[40, 52, 61],
+        ...                           per_episode=[True, False, True, True])
+        >>> result.success_rate == sum(result.per_episode) / result.episodes
+        True
+        >>> json.loads(json.dumps(result.to_dict())) == result.to_dict()  # JSON-ready
+        True
     """
 
     episodes: int
@@ -47,6 +60,7 @@ class EvaluationResult:
     per_episode: list[bool] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
+        """The fields as a plain, JSON-serialisable dict."""
         return asdict(self)
 
 

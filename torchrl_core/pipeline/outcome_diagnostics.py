@@ -31,7 +31,30 @@ __all__ = ["embed_frames", "evaluate_outcome_encoder", "plot_outcome_embeddings"
 def embed_frames(
     encoder: nn.Module, observations: torch.Tensor, batch_size: int = 256
 ) -> torch.Tensor:
-    """Embeds ``[F, ...]`` observations in chunks (bounded memory)."""
+    """Embeds ``[F, ...]`` observations in chunks (bounded memory).
+
+    Runs without gradient, with the encoder in whatever mode it is in (call ``encoder.eval()``
+    first for a deterministic embedding).
+
+    Args:
+        encoder: maps ``[B, ...]`` observations to ``[B, D]`` embeddings.
+        observations: ``[F, ...]`` observations.
+        batch_size: observations per chunk.
+
+    Returns:
+        ``[F, D]`` embeddings, detached.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_core.modules import OutcomeEncoder, StateEncoder
+        >>> encoder = OutcomeEncoder(StateEncoder(18, hidden_dims=(32,), out_dim=32), embed_dim=8)
+        >>> states = torch.randn(10, 18)
+        >>> z = embed_frames(encoder, states, batch_size=4)  # chunks of 4, 4 and 2
+        >>> z.shape, z.requires_grad
+        (torch.Size([10, 8]), False)
+        >>> torch.allclose(z, encoder(states))
+        True
+    """
     return torch.cat([encoder(chunk) for chunk in observations.split(batch_size)])
 
 
@@ -83,12 +106,54 @@ def evaluate_outcome_encoder(
 ) -> dict[str, Any]:
     """The held-out diagnostics (see the module doc) of ``encoder`` and ``heads`` on ``frames``.
 
+    Both modules are evaluated in eval mode and put back in the encoder's mode afterwards.
+    Retrieval uses 512 queries drawn as in training with ``num_negatives`` negatives (halved
+    until the split offers that many).
+
     Args:
+        encoder: the outcome encoder ``f_phi``.
+        heads: the auxiliary heads (:class:`~torchrl_core.modules.OutcomeHeads`).
         frames: held-out outcome frames (:func:`~torchrl_core.data.build_outcome_frames`).
+
+    Keyword Args:
+        obs_key: the observation key of ``frames``.
+        num_negatives: ``M`` of the retrieval queries.
+        seed: seed of the retrieval queries.
+        plot_path: where to save :func:`plot_outcome_embeddings`' picture (none by default).
 
     Returns:
         ``terminal_retrieval_top1``, ``ttg_mae``, ``terminal_auroc`` (``None`` where the split
-        lacks what a metric needs) and the frame counts.
+        lacks what a metric needs), ``eval_episodes`` (the number of held-out episodes; absent
+        for an empty split) and, with ``plot_path``, ``plot`` (its path as a string).
+
+    Examples:
+        An untrained encoder on two successful demos and a failed one (so the numbers are
+        chance-level; only their ranges are checked):
+
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_core.data import build_outcome_frames
+        >>> from torchrl_core.modules import OutcomeEncoder, OutcomeHeads, StateEncoder
+        >>> def demo(episode, success, num_steps=6):  # random 4-d states, task 18
+        ...     obs = torch.randn(num_steps + 1, 4)
+        ...     return TensorDict({"state": obs[:-1], "next": {"state": obs[1:]},
+        ...                        "episode": torch.full((num_steps,), episode),
+        ...                        "task_id": torch.full((num_steps,), 18),
+        ...                        "episode_success": torch.full((num_steps,), success)},
+        ...                       batch_size=[num_steps])
+        >>> demos = torch.cat([demo(0, True), demo(1, True), demo(2, False)])
+        >>> frames = build_outcome_frames([demos], "state", window=2)  # 3 x 7 frames
+        >>> encoder = OutcomeEncoder(StateEncoder(4, hidden_dims=(32,), out_dim=32), embed_dim=8)
+        >>> heads = OutcomeHeads(embed_dim=8, hidden=16)
+        >>> result = evaluate_outcome_encoder(encoder, heads, frames, obs_key="state",
+        ...                                   num_negatives=4)
+        >>> sorted(result)
+        ['eval_episodes', 'terminal_auroc', 'terminal_retrieval_top1', 'ttg_mae']
+        >>> result["eval_episodes"], encoder.training  # training mode restored
+        (3, True)
+        >>> all(0.0 <= result[k] <= 1.0 for k in ("terminal_retrieval_top1", "ttg_mae",
+        ...                                       "terminal_auroc"))
+        True
     """
     was_training = encoder.training
     encoder.eval()
@@ -126,7 +191,45 @@ def evaluate_outcome_encoder(
 
 def plot_outcome_embeddings(z: torch.Tensor, frames: TensorDictBase, path: str | Path) -> Path:
     """A 2-D PCA of the embeddings: successful demos coloured by time-to-goal, terminal frames
-    ringed, failed demos as grey crosses."""
+    ringed, failed demos as grey crosses.
+
+    Draws with matplotlib's Agg canvas (no ``pyplot``, so the caller's backend is untouched)
+    and saves a 6.5 x 5 inch figure at 120 dpi (780 x 600 pixels; the format follows the
+    suffix of ``path``).
+
+    Args:
+        z: ``[F, D]`` embeddings of ``frames``, on CPU.
+        frames: the outcome frames (:func:`~torchrl_core.data.build_outcome_frames`).
+        path: the image file to write; its folder must exist.
+
+    Returns:
+        ``path``, as a :class:`~pathlib.Path`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_core.data import build_outcome_frames
+        >>> from torchrl_core.modules import OutcomeEncoder, OutcomeHeads, StateEncoder
+        >>> def demo(episode, success, num_steps=6):  # random 4-d states, task 18
+        ...     obs = torch.randn(num_steps + 1, 4)
+        ...     return TensorDict({"state": obs[:-1], "next": {"state": obs[1:]},
+        ...                        "episode": torch.full((num_steps,), episode),
+        ...                        "task_id": torch.full((num_steps,), 18),
+        ...                        "episode_success": torch.full((num_steps,), success)},
+        ...                       batch_size=[num_steps])
+        >>> demos = torch.cat([demo(0, True), demo(1, True), demo(2, False)])
+        >>> frames = build_outcome_frames([demos], "state", window=2)  # 3 x 7 frames
+        >>> encoder = OutcomeEncoder(StateEncoder(4, hidden_dims=(32,), out_dim=32), embed_dim=8)
+        >>> import shutil, tempfile
+        >>> from pathlib import Path
+        >>> from matplotlib.image import imread
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> png = plot_outcome_embeddings(embed_frames(encoder, frames["state"]), frames,
+        ...                               folder / "embeddings.png")
+        >>> imread(png).shape  # height, width, RGBA
+        (600, 780, 4)
+        >>> shutil.rmtree(folder)
+    """
     # Figure + the Agg canvas directly: no pyplot, so no global backend switch in the caller
     # (matplotlib.use("Agg") here would stop a notebook from showing its own figures inline).
     from matplotlib.backends.backend_agg import FigureCanvasAgg

@@ -682,7 +682,7 @@ def plot_training_curves(
     stds, the tables' convention). Written atomically as PNG.
 
     Examples:
-        >>> import tempfile, pathlib
+        >>> import shutil, tempfile, pathlib
         >>> cells = [{"task": "reach", "method": "dp3", "seed": 0,
         ...           "evaluations": [{"step": s, "successes": s, "episodes": 10}
         ...                           for s in (2, 5, 9)],
@@ -690,6 +690,7 @@ def plot_training_curves(
         >>> out = plot_training_curves(cells, pathlib.Path(tempfile.mkdtemp()) / "c.png")
         >>> out.read_bytes()[:4] == b"\\x89PNG"
         True
+        >>> shutil.rmtree(out.parent)
     """
     # Figure + the Agg canvas directly: no pyplot, so no global backend switch in the caller.
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -775,8 +776,28 @@ def plot_training_curves(
 def read_results(path: str | os.PathLike) -> tuple[list[CellResult], dict[str, Any]]:
     """Reads a ``results.json`` written by :func:`write_report`: validated cells and summary.
 
+    Returns:
+        ``(cells, summary)``: the :class:`CellResult` s and the :func:`summarise` dict.
+
     Raises:
         ValueError: if the file lacks the ``cells`` or ``summary`` entry.
+
+    Examples:
+        >>> import json, shutil, tempfile
+        >>> from pathlib import Path
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> cell = CellResult("reach", "dp3", 0, evaluations=[{"step": 1, "successes": 9,
+        ...                   "episodes": 10}], final={"successes": 8, "episodes": 10})
+        >>> paths = write_report([cell], folder, title="demo")
+        >>> cells, summary = read_results(paths["results"])
+        >>> cells == [cell], summary["average"]["dp3"]["final"]["mean"]
+        (True, 0.8)
+        >>> _ = (folder / "other.json").write_text(json.dumps({"cells": []}))
+        >>> read_results(folder / "other.json")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: ...other.json is not a results.json of write_report (needs 'cells', 'summary')
+        >>> shutil.rmtree(folder)
     """
     data = json.loads(Path(path).read_text())
     if not isinstance(data, dict) or "cells" not in data or "summary" not in data:
@@ -812,13 +833,14 @@ def write_report(
         ``{"results": ..., "report": ..., "plot": ...}`` paths.
 
     Examples:
-        >>> import tempfile
+        >>> import shutil, tempfile
         >>> cells = [{"task": "reach", "method": "dp3", "seed": 0,
         ...           "evaluations": [{"step": 1, "successes": 9, "episodes": 10}],
         ...           "final": {"successes": 8, "episodes": 10}}]
         >>> paths = write_report(cells, tempfile.mkdtemp(), title="demo")
         >>> sorted(p.name for p in paths.values())
         ['report.md', 'results.json', 'training_curves.png']
+        >>> shutil.rmtree(paths["report"].parent)
     """
     cell_list = [_as_cell(c) for c in cells]
     summary = summarise(cell_list, k=k, level=level)

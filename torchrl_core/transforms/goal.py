@@ -42,6 +42,34 @@ class GoalTableTransform(Transform):
 
     ``mode="random"`` replaces the goal by a random unit vector of the same size, drawn per
     episode (the paper's "Random z_goal" ablation, Table 3): see :class:`GoalPrototypeTransform`.
+
+    Args:
+        table: ``[K, D]`` goal vectors, finite.
+        task_ids: the task id of each row (``K`` ints), or ``None`` for one goal for every task.
+
+    Keyword Args:
+        out_key, task_id_key, mode, seed, episode_key: as in :class:`GoalPrototypeTransform`.
+
+    Raises:
+        ValueError: an unknown ``mode``; a table that is not ``[K, D]`` with ``K, D > 0``, or
+            holds NaN or inf; a number of task ids other than ``K``.
+        KeyError: (when called) a task id without a row, or no task id with a several-row table.
+
+    Examples:
+        Three tasks' goals (one-hot, ``D = 3``), as a transform on a batch of task ids:
+
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> t = GoalTableTransform(torch.eye(3), task_ids=[18, 36, 4])
+        >>> t(TensorDict({"task_id": torch.tensor([4, 18])}, batch_size=[2]))["z_goal"]
+        tensor([[0., 0., 1.],
+                [1., 0., 0.]])
+        >>> t.goal_for(36), t.embed_dim
+        (tensor([0., 1., 0.]), 3)
+        >>> t(TensorDict({"task_id": torch.tensor([7])}, batch_size=[1]))  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        KeyError: 'GoalTableTransform: no goal vector for task id(s) [7]; known tasks: 18 (drawer-open-v3), ...'
     """
 
     def __init__(
