@@ -123,6 +123,44 @@ def test_study_end_to_end_resume_and_kill(tmp_path, monkeypatch):
         run_study(StudyConfig(**(TINY | {"seeds": [1]})), out, progress=False)
 
 
+def test_ablation_shares_the_main_study_folder(tmp_path):
+    out = tmp_path / "study"
+    run_study(StudyConfig(**(TINY | {"methods": ["mp1+core"]})), out, progress=False)
+    baseline = out / "cells" / "default" / "mp1+core" / "reach-v3" / "seed0" / "result.json"
+    mtime = baseline.stat().st_mtime_ns
+    # results written before cells carried a fingerprint are matched through config.json
+    record = json.loads(baseline.read_text())
+    del record["fingerprint"]
+    baseline.write_text(json.dumps(record))
+    mtime = baseline.stat().st_mtime_ns
+
+    ablation = StudyConfig(
+        **TINY
+        | {
+            "name": "tiny_ablation",
+            "methods": ["mp1+core"],
+            "settings": [
+                {"name": "default"},
+                {"name": "no_ttg", "label": "w/o L_ttg", "stage1": {"lambda_ttg": 0.0}},
+            ],
+        }
+    )
+    result = run_study(ablation, out, progress=False)
+    assert baseline.stat().st_mtime_ns == mtime  # the shared cell was read, not rerun
+    assert sorted(c.method for c in result["cells"]) == ["mp1+core", "mp1+core [w/o L_ttg]"]
+    assert (out / "studies" / "tiny_ablation.json").is_file()
+    assert "w/o L_ttg" in (out / "report-tiny_ablation" / "report.md").read_text()
+    assert "tiny test study" in (out / "report" / "report.md").read_text()  # left alone
+    assert len(list((out / "encoders").rglob("encoder.pt"))) == 2  # lambda_ttg=0 trains its own
+
+    # a study whose cell of the same name is another experiment is refused, not mixed in
+    other = StudyConfig(
+        **(TINY | {"name": "tiny_other", "methods": ["mp1+core"], "final_episodes": 3})
+    )
+    with pytest.raises(ValueError, match="other settings"):
+        run_study(other, out, progress=False)
+
+
 def test_cli_study(tmp_path, capsys):
     config = tmp_path / "tiny.json"
     config.write_text(json.dumps(TINY | {"methods": ["mp1"]}))

@@ -582,7 +582,9 @@ def _add_study(sub: argparse._SubParsersAction) -> None:
             "Stage II (shared between the cells that use them), Stage III and the final "
             "evaluation. Finished cells are skipped on a rerun, so an interrupted study resumes. "
             "Writes OUT/report/report.md (both protocols' tables), results.json and "
-            f"training_curves.png. Shipped configs: {', '.join(SHIPPED_STUDIES)}."
+            "training_curves.png. An ablation may share the main study's OUT: it reuses the "
+            "demos, encoders and identical cells, and writes OUT/report-<name>/. "
+            f"Shipped configs: {', '.join(SHIPPED_STUDIES)}."
         ),
     )
     p.add_argument("--config", required=True, help="a shipped config name or a JSON file")

@@ -18,6 +18,7 @@ and banks are kept. Methods are ``<backbone>`` or ``<backbone>+<goal>`` (``dp3``
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import time
@@ -384,6 +385,61 @@ class _Runner:
         return path, time.perf_counter() - start
 
     # --------------------------------------------------------------- Stage III + evaluation
+    def cell_settings(self, cell: StudyCell) -> dict[str, Any]:
+        """Everything that determines a cell's result (the device aside), resolved."""
+        _, goal = parse_method(cell.method)
+        needs = PolicyConfig(goal=goal)
+        s3 = {**self.cfg.stage3, **cell.setting.stage3}
+        settings: dict[str, Any] = {
+            "method": cell.method,
+            "tasks": cell.tasks,
+            "seed": cell.seed,
+            "obs": self.cfg.obs,
+            "num_points": self.cfg.num_points,
+            "demos": self.demo_settings(cell.setting),
+            "stage3": s3,
+            "final": [self.cfg.final_episodes, self.cfg.final_envs],
+        }
+        if needs.needs_z_t or needs.goal_source == "prototype":
+            settings["stage1"] = self.stage1_settings(cell.setting, cell.seed)
+        if needs.goal_source == "prototype":
+            settings["stage2"] = {**_STAGE2_DEFAULTS, **self.cfg.stage2, **cell.setting.stage2}
+        return settings
+
+    def cell_fingerprint(self, cell: StudyCell) -> str:
+        """A hash of :meth:`cell_settings`: studies sharing an output folder share a cell only
+        when it is the same experiment."""
+        return _key(self.cell_settings(cell))
+
+    def _finished_cell(
+        self, cell: StudyCell, result_file: Path, fingerprint: str
+    ) -> list[CellResult]:
+        record = json.loads(result_file.read_text())
+        stored = record.get("fingerprint") or self._home_fingerprint(cell)
+        if stored != fingerprint:
+            raise ValueError(
+                f"{result_file} holds a result made with other settings than study "
+                f"{self.cfg.name!r} asks for in cell {cell.folder}; run this study in another "
+                "folder (--out)."
+            )
+        method = cell.report_method(len(self.cfg.settings))
+        return [
+            dataclasses.replace(CellResult.from_dict(r), method=method) for r in record["cells"]
+        ]
+
+    def _home_fingerprint(self, cell: StudyCell) -> str | None:
+        """Results written before cells carried a fingerprint were made by the folder's first
+        study (``config.json``): the cell's fingerprint under that study's config."""
+        config_file = self.out / "config.json"
+        if not config_file.is_file():
+            return None
+        home = StudyConfig(**json.loads(config_file.read_text()))
+        runner = _Runner(home, self.out, progress=False)
+        for other in study_cells(home):
+            if other.folder == cell.folder:
+                return runner.cell_fingerprint(other)
+        return None
+
     def run_cell(self, cell: StudyCell) -> list[CellResult]:
         from torchrl_core.modules import load_outcome_encoder
         from torchrl_core.pipeline.policy_training import (
@@ -394,8 +450,9 @@ class _Runner:
 
         folder = self.out / "cells" / cell.folder
         result_file = folder / "result.json"
+        fingerprint = self.cell_fingerprint(cell)
         if result_file.is_file():
-            return [CellResult.from_dict(r) for r in json.loads(result_file.read_text())["cells"]]
+            return self._finished_cell(cell, result_file, fingerprint)
         timings: dict[str, float] = {}
         backbone, goal = parse_method(cell.method)
         demos, timings["demos"] = self.demos(cell.setting)
@@ -463,6 +520,7 @@ class _Runner:
                         "seed": cell.seed,
                     },
                     "cells": [c.to_dict() for c in cells],
+                    "fingerprint": fingerprint,
                     "seconds": {k: round(v, 1) for k, v in timings.items()},
                     "train_iterations_per_second": round(trained.iterations_per_second, 2),
                 },
@@ -485,7 +543,12 @@ def run_study(
     Args:
         cfg: the study.
         out: its folder (``config.json``, ``demos/``, ``encoders/``, ``prototypes/``,
-            ``cells/``, ``report/``).
+            ``cells/``, ``report/``). Several studies may share one folder: an ablation run
+            into the main study's folder reuses its demos, encoders, prototypes and the cells
+            that are the same experiment (same resolved settings, checked by a fingerprint
+            stored with each result); its config and report go to ``studies/<name>.json`` and
+            ``report-<name>/``. A cell of the same folder name made with other settings is
+            an error, never silently reused.
         progress: show progress bars (cells, with an ETA, and each stage).
         max_cells: stop after this many cells (the finished ones count); ``None``: all.
         only_methods: run only the cells of these methods (the report covers the cells run or
@@ -501,7 +564,7 @@ def run_study(
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    config_file = out / "config.json"
+    config_file, report_dir = _study_files(cfg, out)
     wanted = cfg.to_dict()
     if config_file.is_file():
         saved = json.loads(config_file.read_text())
@@ -510,7 +573,8 @@ def run_study(
         same = {k: v for k, v in json.loads(json.dumps(wanted)).items() if k != "device"}
         if saved != same:
             raise ValueError(
-                f"{out} holds a study with another config; use another folder (or delete it)."
+                f"{out} holds a study named {cfg.name!r} with another config; use another "
+                "folder (or delete it)."
             )
     else:
         atomic_write_text(config_file, json.dumps(wanted, indent=2))
@@ -536,7 +600,7 @@ def run_study(
     bar.close()
     report = write_report(
         results,
-        out / "report",
+        report_dir,
         title=f"Study {cfg.name!r}",
         paper_reference=cfg.paper_reference,
         extra_markdown=_report_header(
@@ -551,6 +615,20 @@ def run_study(
         "done": len(todo),
         "total": len(cells),
     }
+
+
+def _study_files(cfg: StudyConfig, out: Path) -> tuple[Path, Path]:
+    """Where a study keeps its config and its report inside ``out``.
+
+    The folder's first study keeps ``config.json`` and ``report/``. Other studies may share the
+    folder (and so its demos, encoders, prototypes and the cells that are the same experiment,
+    e.g. an ablation's baseline row and the main study's cell): they keep
+    ``studies/<name>.json`` and ``report-<name>/``.
+    """
+    home = out / "config.json"
+    if not home.is_file() or json.loads(home.read_text()).get("name") == cfg.name:
+        return home, out / "report"
+    return out / "studies" / f"{cfg.name}.json", out / f"report-{cfg.name}"
 
 
 def _report_header(
