@@ -357,3 +357,15 @@ def test_lerobot_parquet(tmp_path: Path, version: str) -> None:
     assert eps[0]["state"].dtype == torch.float32
     torch.testing.assert_close(eps[2]["state"][:, 0], torch.arange(6.0) + 200)
     assert eps[1]["success"].tolist() == [False, False, True]
+
+
+def test_cli_info_describes_a_converted_dataset(tmp_path, capsys):
+    """`torchrl-core info` reads only the format's required keys (converted data lacks the rest)."""
+    from torchrl_core.cli import main as cli_main
+    from torchrl_core.data import write_action_free_dataset
+
+    episodes = [{"state": np.zeros((5, 18), np.float32), "success": np.array([0, 0, 0, 0, 1])}]
+    path = write_action_free_dataset(episodes, tmp_path / "af", task="reach", obs_keys=["state"])
+    assert cli_main(["info", str(path)]) == 0
+    line = capsys.readouterr().out
+    assert "reach-v3 action_free" in line and "1 episodes" in line

@@ -676,15 +676,33 @@ def _cmd_info(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps({"path": str(path), **meta}, indent=2))
             continue
-        lengths = meta["episode_lengths"]
-        mean_len = sum(lengths) / len(lengths) if lengths else 0
-        print(
-            f"{path}: {meta['task']} {meta['kind']}, {meta['num_episodes']} episodes, "
-            f"{meta['num_steps']} steps (mean length {mean_len:.0f}), obs={meta['observation']['obs']}, "
-            f"demonstrator={meta['demonstrator']['kind']}, seeds {meta['seeds'][:1]}..{meta['seeds'][-1:]}, "
-            f"{meta['attempts']} attempts, {meta['seconds']} s"
-        )
+        print(_describe_dataset(path, meta))
     return 0
+
+
+def _describe_dataset(path: str | os.PathLike, meta: dict) -> str:
+    """One line per dataset. Only the format's required keys are assumed: datasets written by
+    ``write_demo_dataset`` / ``write_action_free_dataset`` may lack the generator's entries."""
+    lengths = meta.get("episode_lengths") or []
+    mean_len = sum(lengths) / len(lengths) if lengths else 0
+    parts = [
+        f"{path}: {meta.get('task', '?')} {meta.get('kind', '?')}",
+        f"{meta.get('num_episodes', len(lengths))} episodes",
+        f"{meta.get('num_steps', sum(lengths))} steps (mean length {mean_len:.0f})",
+    ]
+    if isinstance(meta.get("observation"), dict) and "obs" in meta["observation"]:
+        parts.append(f"obs={meta['observation']['obs']}")
+    if isinstance(meta.get("demonstrator"), dict) and "kind" in meta["demonstrator"]:
+        parts.append(f"demonstrator={meta['demonstrator']['kind']}")
+    if meta.get("seeds"):
+        parts.append(f"seeds {meta['seeds'][:1]}..{meta['seeds'][-1:]}")
+    if "attempts" in meta:
+        parts.append(f"{meta['attempts']} attempts")
+    if "seconds" in meta:
+        parts.append(f"{meta['seconds']} s")
+    if meta.get("source"):
+        parts.append(f"source={meta['source']}")
+    return ", ".join(parts)
 
 
 def _add_tasks(sub: argparse._SubParsersAction) -> None:
