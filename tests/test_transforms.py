@@ -31,6 +31,7 @@ from torchrl_core.envs import make_metaworld_env, task_id
 from torchrl_core.modules import encoder_preset
 from torchrl_core.transforms import (
     GoalPrototypeTransform,
+    GoalTableTransform,
     OutcomeEmbeddingTransform,
     TextGoalTransform,
 )
@@ -421,6 +422,26 @@ def test_goal_errors():
         GoalPrototypeTransform(_unit(), mode="zeros")
     with pytest.raises(ValueError, match="Unknown Meta-World task"):
         GoalPrototypeTransform({"not-a-task": _unit()})
+
+
+def test_goal_table_without_task_ids_needs_one_row():
+    # Several rows and no task ids used to serve row 0 to every task, silently.
+    with pytest.raises(
+        ValueError, match=r"without task_ids .* got a \[3, 8\] table: pass task_ids"
+    ):
+        GoalTableTransform(torch.randn(3, 8))
+    with pytest.raises(ValueError, match=r"got a \[2, 8\] table"):
+        GoalTableTransform(torch.randn(2, 8), mode="random")
+    # One row without task ids: every entry gets it, whatever its task id (or none).
+    row = torch.randn(1, 8)
+    t = GoalTableTransform(row)
+    td = t(TensorDict({"task_id": torch.tensor([REACH, DRAWER, 3])}, batch_size=[3]))
+    assert torch.equal(td["z_goal"], row.expand(3, 8))
+    assert t.known_task_ids == []
+    # Several rows with their task ids are fine.
+    t = GoalTableTransform(torch.eye(2), task_ids=[REACH, DRAWER])
+    td = t(TensorDict({"task_id": torch.tensor([DRAWER, REACH])}, batch_size=[2]))
+    assert torch.equal(td["z_goal"], torch.eye(2).flip(0))
 
 
 # ----------------------------------------------------------------------- random z_goal mode

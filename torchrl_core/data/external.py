@@ -247,19 +247,21 @@ def write_action_free_dataset(
         FileExistsError: ``path`` exists and ``overwrite`` is false (checked before any work).
 
     Examples:
-        >>> import tempfile
+        >>> import shutil, tempfile
         >>> import numpy as np
         >>> from torchrl_core.data import DemoDataset
         >>> rng = np.random.default_rng(0)
         >>> episodes = [{"state": rng.normal(size=(n, 18))} for n in (12, 9)]
+        >>> folder = tempfile.mkdtemp()
         >>> path = write_action_free_dataset(
-        ...     episodes, tempfile.mkdtemp() + "/drawer-open-v3/action_free",
+        ...     episodes, folder + "/drawer-open-v3/action_free",
         ...     task="drawer-open", obs_keys=["state"])
         >>> ds = DemoDataset(path)
         >>> ds.kind, ds.num_episodes, len(ds)  # 12 + 9 observations are 11 + 8 transitions
         ('action_free', 2, 19)
         >>> ds.episode(1)["next", "state"].shape, ds.episode(1)["episode_success"].all().item()
         (torch.Size([8, 18]), True)
+        >>> shutil.rmtree(folder)
     """
     start = time.perf_counter()
     path = Path(path)
@@ -493,7 +495,7 @@ def load_lerobot_episodes(
         ``data_path`` says so) and read by a small reader; real LeRobot tables are parquet,
         which the default reader handles:
 
-        >>> import json, tempfile
+        >>> import json, shutil, tempfile
         >>> from pathlib import Path
         >>> import numpy as np
         >>> root = Path(tempfile.mkdtemp())
@@ -515,6 +517,7 @@ def load_lerobot_episodes(
         ([(6, 18), (4, 18)], [False, False, False, False, False, True])
         >>> path = write_action_free_dataset(eps, root / "core" / "drawer-open-v3" / "action_free",
         ...                                  task="drawer-open", obs_keys=["state"])
+        >>> shutil.rmtree(root)
     """
     root = Path(root)
     info_path = root / "meta" / "info.json"

@@ -385,14 +385,16 @@ def save_outcome_encoder(
         the path written.
 
     Examples:
-        >>> import tempfile, os, torch
+        >>> import os, shutil, tempfile
         >>> cfg = encoder_preset("cpu")
         >>> enc = cfg.build_encoder()
-        >>> path = os.path.join(tempfile.mkdtemp(), "f_phi.pt")
+        >>> folder = tempfile.mkdtemp()
+        >>> path = os.path.join(folder, "f_phi.pt")
         >>> _ = save_outcome_encoder(path, enc, cfg, extra={"task": "drawer-open"})
         >>> enc2, cfg2, extra = load_outcome_encoder(path)
         >>> cfg2 == cfg, extra["task"], encoder_fingerprint(enc2) == encoder_fingerprint(enc)
         (True, 'drawer-open', True)
+        >>> shutil.rmtree(folder)
     """
     _check_matches(encoder, config)
     extra = {} if extra is None else dict(extra)

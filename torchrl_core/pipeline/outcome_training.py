@@ -94,14 +94,40 @@ class OutcomeTrainingConfig:
         temperature, lambda_nce, lambda_ttg, lambda_term: the loss (equations 1-4).
         terminal_pos_weight: BCE weight of terminal frames; ``"auto"`` balances the classes
             (non-terminal / terminal frame count: terminal windows are ~5% of the frames).
-        eval_fraction: fraction of each dataset's demos held out for diagnostics.
+        eval_fraction: fraction of the demos held out for diagnostics (never trained on): per
+            (task, success) group over all datasets, the last ``ceil(fraction * n)`` episodes
+            in the order of the sorted dataset paths, then of the episodes in each (so the
+            split is fixed by the data, but renaming a dataset folder can change it).
         log_every, checkpoint_every: in steps.
-        logger: TorchRL logger type (``"csv"``, ``"tensorboard"``, ``"wandb"``, ...).
+        logger: TorchRL logger type (``"csv"``, ``"tensorboard"``, ``"wandb"``, ...);
+            ``""`` or ``None``: no logger.
         seed: seeds the model, the split and the sampler.
         device: where the encoder, its heads, the loss and the optimiser state live and each
             batch is sent (``"cpu"``, ``"cuda"``, ``"cuda:N"``, ``"mps"``); the frames stay in
             CPU memory. Files are written with CPU tensors, and a run may resume on another
             device (its numbers then differ from an uninterrupted run's).
+
+    Examples:
+        A state-based run on one task: a single folder becomes a list, task names are
+        resolved, and the encoder config is the preset's with the observation's size:
+
+        >>> cfg = OutcomeTrainingConfig(data="data/demos", out="runs/encoder",
+        ...                             tasks=["drawer-open"], obs_key="state", preset="state")
+        >>> cfg.data, cfg.tasks
+        (['data/demos'], ['drawer-open-v3'])
+        >>> enc_cfg = cfg.encoder_config(in_dim=18)
+        >>> enc_cfg.backbone, enc_cfg.obs_key, enc_cfg.in_dim
+        ('state', 'state', 18)
+
+        The scale presets of :data:`TRAINING_PRESETS` are keyword arguments:
+
+        >>> OutcomeTrainingConfig(data="data/demos", out="runs/encoder",
+        ...                       **TRAINING_PRESETS["cpu"]).num_points
+        128
+        >>> OutcomeTrainingConfig(data="data/demos", out="runs/encoder", eval_fraction=1.0)
+        Traceback (most recent call last):
+        ...
+        ValueError: eval_fraction must be in [0, 1), got 1.0.
     """
 
     data: list[str]
@@ -149,6 +175,10 @@ class OutcomeTrainingConfig:
             self.tasks = [resolve_task_name(t) for t in self.tasks]
 
     def encoder_config(self, in_dim: int) -> OutcomeEncoderConfig:
+        """The encoder's config: :attr:`preset` with :attr:`obs_key` and :attr:`encoder` applied.
+
+        ``in_dim`` (the observation's size) is used by the ``state`` backbone only.
+        """
         overrides = {"obs_key": self.obs_key, **self.encoder}
         if self.preset == "state" or overrides.get("backbone") == "state":
             overrides.setdefault("in_dim", in_dim)
@@ -157,7 +187,35 @@ class OutcomeTrainingConfig:
 
 @dataclass
 class OutcomeTrainingResult:
-    """Paths and numbers of a finished Stage-I run."""
+    """Paths and numbers of a finished Stage-I run (what :func:`train_outcome_encoder` returns).
+
+    Attributes:
+        encoder_path: the run's ``encoder.pt`` (read it with
+            :func:`~torchrl_core.modules.load_outcome_encoder`; the heads are under ``"heads"``
+            of its extra metadata).
+        diagnostics: the held-out diagnostics (also in ``diagnostics.json``) and run facts
+            (``steps``, ``train_seconds``, frame counts, the negatives drawn).
+        steps: gradient steps done (fewer than ``max_steps`` when ``max_minutes`` stopped it).
+        seconds: training wall-clock time.
+        samples_per_second: ``steps * batch_size / seconds``.
+
+    Examples:
+        Built by hand here around a saved (untrained) encoder; a real one comes from
+        :func:`train_outcome_encoder`:
+
+        >>> import shutil, tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_core.modules import load_outcome_encoder
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> enc_cfg = encoder_preset("state", in_dim=18)
+        >>> path = save_outcome_encoder(folder / "encoder.pt", enc_cfg.build_encoder(), enc_cfg)
+        >>> result = OutcomeTrainingResult(encoder_path=path, diagnostics={"terminal_auroc": 0.97},
+        ...                                steps=500, seconds=50.0, samples_per_second=320.0)
+        >>> encoder, loaded_cfg, _ = load_outcome_encoder(result.encoder_path)
+        >>> loaded_cfg == enc_cfg, result.diagnostics["terminal_auroc"]
+        (True, 0.97)
+        >>> shutil.rmtree(folder)
+    """
 
     encoder_path: Path
     diagnostics: dict[str, Any]

@@ -108,6 +108,33 @@ class PolicyConfig:
         num_inference_steps: DDIM steps (dp3) or MeanFlow steps (mp1).
         dispersive_weight: weight of MP1's dispersive regulariser (mp1 only; 0 disables it).
         overrides: explicit model sizes that replace the preset's (keys of :data:`POLICY_PRESETS`).
+
+    Raises:
+        ValueError: an unknown backbone, goal, obs or preset (the message lists the accepted
+            values); a ``horizon``, ``n_obs_steps``, ``n_action_steps``, ``num_points`` or
+            ``action_dim`` that is not a positive int; a ``horizon`` shorter than
+            ``n_obs_steps - 1 + n_action_steps``; an unknown override; a negative
+            ``dispersive_weight``, or a non-zero one with ``dp3``.
+
+    Examples:
+        MP1 with CORE goals on the state observation; what the goal method implies:
+
+        >>> cfg = PolicyConfig(backbone="mp1", goal="core", obs="state")
+        >>> cfg.variant, cfg.goal_source, cfg.needs_z_t, cfg.obs_keys, cfg.num_inference_steps
+        ('core', 'prototype', True, ('state',), 1)
+        >>> PolicyConfig.from_dict(cfg.to_dict()) == cfg
+        True
+
+        The +TEXT goal is a sentence embedding (384 numbers), and overrides change the sizes:
+
+        >>> PolicyConfig(goal="text").goal_dim, PolicyConfig(goal="text").needs_z_t
+        (384, False)
+        >>> PolicyConfig(overrides={"pc_out": 32}).sizes["pc_out"]
+        32
+        >>> PolicyConfig(horizon=8)
+        Traceback (most recent call last):
+        ...
+        ValueError: horizon (8) must cover the executed actions: it needs >= n_obs_steps - 1 + n_action_steps = 9.
     """
 
     backbone: str = "dp3"
@@ -180,10 +207,12 @@ class PolicyConfig:
         return {**POLICY_PRESETS[self.preset], **self.overrides}
 
     def to_dict(self) -> dict[str, Any]:
+        """The fields as a JSON-able dict (what policy files and checkpoints store)."""
         return asdict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
+        """The config of :meth:`to_dict`'s dict; an unknown field is a ValueError."""
         known = {f.name for f in fields(cls)}
         unknown = set(data) - known
         if unknown:

@@ -48,7 +48,25 @@ _CLOUD_KEYS = ("point_cloud",)
 
 
 def policy_env_obs_modes(cfg: PolicyConfig, encoder_obs_key: str | None = None) -> tuple[str, ...]:
-    """The env observation modes a policy (and its outcome encoder) reads."""
+    """The env observation modes a policy (and its outcome encoder) reads.
+
+    Args:
+        cfg: the policy's config.
+        encoder_obs_key: the observation its outcome encoder reads; added when the policy
+            reads ``z_t`` and does not read that observation itself.
+
+    Examples:
+        >>> from torchrl_core.pipeline import PolicyConfig
+        >>> policy_env_obs_modes(PolicyConfig(obs="point_cloud", goal="core"), "point_cloud")
+        ('point_cloud', 'agent_pos')
+        >>> policy_env_obs_modes(PolicyConfig(obs="state", goal="core"), "point_cloud")
+        ('state', 'point_cloud')
+
+        The +TEXT goal does not read ``z_t``: no encoder observation then:
+
+        >>> policy_env_obs_modes(PolicyConfig(obs="state", goal="text"), "point_cloud")
+        ('state',)
+    """
     modes = list(cfg.obs_keys)
     if cfg.needs_z_t and encoder_obs_key is not None and encoder_obs_key not in modes:
         modes.append(encoder_obs_key)
@@ -171,7 +189,18 @@ def make_policy_env(
 
 
 class ChunkSlice(nn.Module):
-    """Picks the executed part of a chunk: ``n`` actions from index ``start``."""
+    """Picks the executed part of a chunk: ``n`` actions from index ``start``.
+
+    Chunks are ``[..., H, action_dim]``; the output is ``[..., n, action_dim]``.
+    :func:`make_chunk_actor` uses ``start = n_obs_steps - 1`` (the current step).
+
+    Examples:
+        >>> import torch
+        >>> chunk = torch.arange(2 * 16 * 4.0).reshape(2, 16, 4)  # 2 envs, H = 16, 4-d actions
+        >>> executed = ChunkSlice(start=1, n=8)(chunk)
+        >>> executed.shape, torch.equal(executed[:, 0], chunk[:, 1])
+        (torch.Size([2, 8, 4]), True)
+    """
 
     def __init__(self, start: int, n: int) -> None:
         super().__init__()

@@ -98,6 +98,27 @@ class PolicyTrainingConfig:
             the Meta-World envs step on the CPU and the batched env hands its observations to
             the policy on this device. Files are written with CPU tensors; a run may resume on
             another device (its numbers then differ from an uninterrupted run's).
+
+    Raises:
+        ValueError: a count that is not a positive int, a negative ``eval_every``, or a goal
+            method whose encoder or prototypes are not given (the message says which option).
+
+    Examples:
+        The architecture may be given as a dict (as in a JSON study config); task names are
+        resolved:
+
+        >>> cfg = PolicyTrainingConfig(data="data/demos", out="runs/policy", tasks=["drawer-open"],
+        ...                            policy={"backbone": "mp1", "obs": "state"})
+        >>> cfg.data, cfg.tasks, cfg.policy.backbone, cfg.policy.goal
+        (['data/demos'], ['drawer-open-v3'], 'mp1', 'none')
+
+        CORE goals need the Stage-I encoder and the Stage-II prototypes:
+
+        >>> PolicyTrainingConfig(data="data/demos", out="runs/policy",
+        ...                      policy=PolicyConfig(goal="core"))
+        Traceback (most recent call last):
+        ...
+        ValueError: goal method 'core' needs the Stage-I encoder: pass encoder= (CLI --encoder runs/encoder/encoder.pt).
     """
 
     data: list[str]
@@ -156,12 +177,36 @@ class PolicyTrainingConfig:
             )
 
     def to_dict(self) -> dict[str, Any]:
+        """The fields as a JSON-able dict, the architecture as its dict."""
         return asdict(self)
 
 
 @dataclass
 class PolicyTrainingResult:
-    """Paths and numbers of a finished Stage-III run."""
+    """Paths and numbers of a finished Stage-III run (what :func:`train_policy` returns).
+
+    Attributes:
+        policy_path: the run's self-contained ``policy.pt`` (read it with :func:`load_policy`).
+        steps: gradient steps done.
+        epochs: epochs done (fewer than asked when ``max_minutes`` stopped the run).
+        seconds: training wall-clock time.
+        iterations_per_second: ``steps / seconds``.
+        evaluations: the periodic evaluations (also in ``evaluations.json``), in order: one
+            ``{"epoch", "step", "success_rate", "tasks": {task: {"successes", "episodes"}}}``
+            each; empty with ``eval_every=0``.
+
+    Examples:
+        Built by hand here; a real one comes from :func:`train_policy`:
+
+        >>> from pathlib import Path
+        >>> result = PolicyTrainingResult(
+        ...     policy_path=Path("runs/policy/policy.pt"), steps=400, epochs=20, seconds=80.0,
+        ...     iterations_per_second=5.0,
+        ...     evaluations=[{"epoch": 20, "step": 400, "success_rate": 0.35,
+        ...                   "tasks": {"drawer-open-v3": {"successes": 7, "episodes": 20}}}])
+        >>> result.evaluations[-1]["tasks"]["drawer-open-v3"], result.policy_path.name
+        ({'successes': 7, 'episodes': 20}, 'policy.pt')
+    """
 
     policy_path: Path
     steps: int
@@ -183,6 +228,30 @@ class PolicyBundle:
         encoder_obs_key: the observation the encoder reads.
         goal_table: ``{task_id: z_goal}`` (``None`` when the goal method has no ``z_goal``).
         meta: the rest of the file (training config, evaluations, versions).
+
+    Examples:
+        Usually from :func:`load_policy`; built by hand here, for a +TEXT policy whose goal
+        table holds a stand-in for the instruction's sentence embedding:
+
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> cfg = PolicyConfig(obs="state", goal="text")
+        >>> policy, _ = build_policy(cfg)
+        >>> drawer = task_id("drawer-open")
+        >>> z_goal = torch.nn.functional.normalize(torch.randn(cfg.goal_dim), dim=0)
+        >>> bundle = PolicyBundle(policy.eval(), cfg, tasks=["drawer-open-v3"], encoder=None,
+        ...                       encoder_obs_key=None, goal_table={drawer: z_goal},
+        ...                       meta={"seed": 0})
+        >>> bundle.device, bundle.actor().n_steps
+        (device(type='cpu'), 8)
+        >>> goal = bundle.goal_transform()
+        >>> td = goal(TensorDict({"task_id": torch.tensor([drawer])}, batch_size=[1]))
+        >>> torch.equal(td["z_goal"][0], z_goal)
+        True
+        >>> bundle.make_env("reach")
+        Traceback (most recent call last):
+        ...
+        ValueError: this policy was trained on ['drawer-open-v3'], not on 'reach-v3'.
     """
 
     policy: GoalConditionedChunkPolicy

@@ -101,6 +101,22 @@ class StudySetting:
         stage3: overrides of :attr:`StudyConfig.stage3`.
         label: how the setting is named in the report (default: ``name``).
         methods: run only these of the study's methods in this setting (default: all).
+
+    Examples:
+        The "w/o L_ttg" row of a loss ablation, for the CORE method only:
+
+        >>> row = StudySetting(name="no_ttg", stage1={"lambda_ttg": 0.0}, label="w/o L_ttg",
+        ...                    methods=["mp1+core"])
+        >>> cfg = StudyConfig(name="ablation", tasks=["drawer-open"], methods=["mp1", "mp1+core"],
+        ...                   settings=[StudySetting(), row])
+        >>> [(s.name, s.methods) for s in cfg.settings]
+        [('default', None), ('no_ttg', ['mp1+core'])]
+
+        Settings in a JSON config are dicts, turned into settings by :class:`StudyConfig`:
+
+        >>> StudyConfig(name="ablation", tasks=["drawer-open"], methods=["mp1"],
+        ...             settings=[{"name": "few_demos", "demos": {"robot": 3}}]).settings[0]
+        StudySetting(name='few_demos', demos={'robot': 3}, stage1={}, stage2={}, stage3={}, label=None, methods=None)
     """
 
     name: str = "default"
@@ -139,6 +155,22 @@ class StudyConfig:
             ``"cuda"``, ``"cuda:N"``, ``"mps"``; the Meta-World envs always step on the CPU).
             Checked when a run starts, so a ``"cuda"`` config still loads on a CPU-only
             machine; a study may resume on another device (CLI: ``--device``).
+
+    Raises:
+        ValueError: no task, method or seed; an unknown task, method or ``obs``; a setting that
+            lists methods the study lacks; duplicate setting names; an unknown demo setting.
+
+    Examples:
+        Task groups expand to their tasks and task names are resolved:
+
+        >>> cfg = StudyConfig(name="small", tasks=["hard", "drawer-open"], methods=["dp3", "dp3+core"],
+        ...                   seeds=[0, 1])
+        >>> len(cfg.tasks), cfg.tasks[-1], [s.name for s in cfg.settings]
+        (7, 'drawer-open-v3', ['default'])
+        >>> StudyConfig(name="typo", tasks=["reach"], methods=["dp3+cor"])  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown method 'dp3+cor': expected <backbone>[+<goal>] with backbone in ['dp3', 'mp1'] and goal in [...] (e.g. 'dp3+core').
     """
 
     name: str
@@ -232,7 +264,23 @@ def _key(*parts: Any) -> str:
 
 @dataclass
 class StudyCell:
-    """One (setting, method, task(s), seed) of a study."""
+    """One (setting, method, task(s), seed) of a study.
+
+    Attributes:
+        setting: the study setting (ablation row) it runs in.
+        method: ``<backbone>[+<goal>]``.
+        tasks: its task (one), or all the study's tasks for a multi-task study.
+        seed: the training seed.
+
+    Examples:
+        >>> cell = StudyCell(StudySetting(), "mp1+core", ["drawer-open-v3"], seed=0)
+        >>> cell.folder, cell.report_method(n_settings=2)
+        ('default/mp1+core/drawer-open-v3/seed0', 'mp1+core')
+        >>> row = StudySetting(name="no_ttg", label="w/o L_ttg")
+        >>> cell = StudyCell(row, "mp1+core", ["drawer-open-v3", "reach-v3"], seed=1)
+        >>> cell.folder, cell.report_method(n_settings=2)
+        ('no_ttg/mp1+core/multitask/seed1', 'mp1+core [w/o L_ttg]')
+    """
 
     setting: StudySetting
     method: str
@@ -241,6 +289,7 @@ class StudyCell:
 
     @property
     def folder(self) -> str:
+        """Where the cell's run lives under the study's ``cells/`` folder."""
         where = self.tasks[0] if len(self.tasks) == 1 else "multitask"
         return f"{self.setting.name}/{self.method}/{where}/seed{self.seed}"
 

@@ -45,14 +45,16 @@ class GoalTableTransform(Transform):
 
     Args:
         table: ``[K, D]`` goal vectors, finite.
-        task_ids: the task id of each row (``K`` ints), or ``None`` for one goal for every task.
+        task_ids: the task id of each row (``K`` ints), or ``None`` for one goal for every task
+            (then the table must have a single row, ``[1, D]``).
 
     Keyword Args:
         out_key, task_id_key, mode, seed, episode_key: as in :class:`GoalPrototypeTransform`.
 
     Raises:
         ValueError: an unknown ``mode``; a table that is not ``[K, D]`` with ``K, D > 0``, or
-            holds NaN or inf; a number of task ids other than ``K``.
+            holds NaN or inf; a number of task ids other than ``K``; several rows and no
+            ``task_ids`` (which row would serve which task?).
         KeyError: (when called) a task id without a row, or no task id with a several-row table.
 
     Examples:
@@ -70,6 +72,16 @@ class GoalTableTransform(Transform):
         Traceback (most recent call last):
         ...
         KeyError: 'GoalTableTransform: no goal vector for task id(s) [7]; known tasks: 18 (drawer-open-v3), ...'
+
+        Without task ids the table holds one goal for every task, so it must have one row:
+
+        >>> GoalTableTransform(torch.ones(1, 3))(TensorDict({}, batch_size=[2]))["z_goal"]
+        tensor([[1., 1., 1.],
+                [1., 1., 1.]])
+        >>> GoalTableTransform(torch.eye(3))
+        Traceback (most recent call last):
+        ...
+        ValueError: a goal table without task_ids serves every task with its single row, got a [3, 3] table: pass task_ids=[...] (the task id of each of its 3 rows), or a [1, D] table.
     """
 
     def __init__(
@@ -96,6 +108,13 @@ class GoalTableTransform(Transform):
             raise ValueError("the goal vectors contain NaN or inf.")
         if task_ids is not None and len(task_ids) != table.shape[0]:
             raise ValueError(f"{len(task_ids)} task ids for {table.shape[0]} goal vectors.")
+        if task_ids is None and table.shape[0] != 1:
+            k, d = table.shape
+            raise ValueError(
+                "a goal table without task_ids serves every task with its single row, got a "
+                f"[{k}, {d}] table: pass task_ids=[...] (the task id of each of its {k} rows), "
+                "or a [1, D] table."
+            )
         super().__init__(in_keys=[], out_keys=[out_key])
         self.task_id_key = task_id_key
         self.episode_key = episode_key
