@@ -232,6 +232,9 @@ def _add_train_encoder(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lr", type=float, default=d.lr)
     p.add_argument("--steps", type=int, default=d.max_steps, help="gradient steps")
     p.add_argument("--minutes", type=float, default=None, help="wall-clock budget (stops earlier)")
+    p.add_argument(
+        "--checkpoint-every", type=int, default=d.checkpoint_every, help="steps between checkpoints"
+    )
     p.add_argument("--temperature", type=float, default=d.temperature, help="tau_c")
     p.add_argument("--lambda-nce", type=float, default=d.lambda_nce)
     p.add_argument("--lambda-ttg", type=float, default=d.lambda_ttg, help="0 removes L_ttg")
@@ -278,6 +281,7 @@ def _cmd_train_encoder(args: argparse.Namespace) -> int:
         lr=args.lr,
         max_steps=args.steps,
         max_minutes=args.minutes,
+        checkpoint_every=args.checkpoint_every,
         temperature=args.temperature,
         lambda_nce=args.lambda_nce,
         lambda_ttg=args.lambda_ttg,
