@@ -1,4 +1,7 @@
-"""TorchRL losses of CORE Stage I (terminal outcome representation learning, paper Eq. 1-4).
+"""TorchRL losses of CORE: Stage I (terminal outcome representation learning, paper Eq. 1-4)
+and the Stage-III action losses of the two policy backbones.
+
+Stage I:
 
 - :class:`TerminalNCELoss`: symmetric terminal InfoNCE with explicit (and optionally in-batch,
   task-masked) negatives (Eq. 1-2).
@@ -8,6 +11,12 @@
 
 Each is a :class:`~torchrl.objectives.LossModule` returning ``loss_*`` entries, usable alone
 (e.g. as an auxiliary representation loss of another agent).
+
+Stage III (the backbone keeps its own action loss; CORE only adds to its conditioning):
+
+- :class:`DiffusionChunkLoss`: DDPM noise prediction on action chunks (DP3-style).
+- :class:`MeanFlowLoss`: the MeanFlow average-velocity identity (MP1-style, one-step sampling),
+  with MP1's optional dispersive regulariser.
 """
 
 from __future__ import annotations
