@@ -39,6 +39,8 @@ source_suffix = {".md": "myst-nb", ".ipynb": "myst-nb", ".rst": "restructuredtex
 myst_enable_extensions = ["dollarmath", "amsmath", "colon_fence", "deflist"]
 myst_heading_anchors = 3
 nb_execution_mode = "off"
+# Warnings (tqdm, Meta-World) in the executed notebooks are noise on a page.
+nb_output_stderr = "remove"
 exclude_patterns = ["_build", "Thumbs.db", ".DS_Store"]
 
 # The API reference.
@@ -68,13 +70,17 @@ def _copy_tutorials(app) -> None:
     """The notebooks live in tutorials/ (their home for users); Sphinx needs them under docs/.
 
     The copies get the notebook language metadata that jupytext leaves out, so that code cells
-    are highlighted as Python.
+    are highlighted as Python. Where the test suite left an executed copy (it does when
+    ``TORCHRL_CORE_EXECUTED_NOTEBOOKS`` names a folder, as CI sets it), that copy is used, so the
+    pages show the outputs and plots of a real run.
     """
     import nbformat
 
     target = DOCS / "tutorials"
+    executed = Path(os.environ.get("TORCHRL_CORE_EXECUTED_NOTEBOOKS", DOCS / "_build" / "executed"))
     for notebook in sorted((ROOT / "tutorials").glob("[0-9][0-9]_*.ipynb")):
-        nb = nbformat.read(notebook, as_version=4)
+        run = executed / notebook.name
+        nb = nbformat.read(run if run.is_file() else notebook, as_version=4)
         nb.metadata.setdefault("kernelspec", {"name": "python3", "display_name": "Python 3", "language": "python"})
         nb.metadata.setdefault("language_info", {"name": "python", "pygments_lexer": "ipython3"})
         text = nbformat.writes(nb)

@@ -8,12 +8,14 @@ a scratch folder, on the tiny settings the tutorials use by default.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
 jupytext = pytest.importorskip("jupytext")
 nbclient = pytest.importorskip("nbclient")
+nbformat = pytest.importorskip("nbformat")
 
 TUTORIALS = Path(__file__).parents[1] / "tutorials"
 SCRIPTS = sorted(TUTORIALS.glob("[0-9][0-9]_*.py"))
@@ -48,5 +50,10 @@ def test_notebook_executes(script: Path, tmp_path: Path) -> None:
         resources={"metadata": {"path": str(tmp_path)}},
     )
     client.execute()  # raises CellExecutionError, with the failing cell and traceback
+    # CI keeps the executed notebooks for the documentation build (plots included)
+    keep = os.environ.get("TORCHRL_CORE_EXECUTED_NOTEBOOKS")
+    if keep:
+        Path(keep).mkdir(parents=True, exist_ok=True)
+        nbformat.write(notebook, Path(keep) / f"{script.stem}.ipynb")
     figures = list((tmp_path / "outputs").rglob("*.png"))
     assert figures, "a tutorial should leave its figures under outputs/"
