@@ -24,7 +24,7 @@ from torchrl.data import ReplayBuffer, TensorStorage
 from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
-from torchrl_core._io import atomic_torch_save
+from torchrl_core._io import atomic_torch_save, load_torch_file
 from torchrl_core.data.dataset import DemoDataset, find_demo_datasets, read_metadata
 from torchrl_core.data.terminal_sampler import (
     DEFAULT_TERMINAL_WINDOW,
@@ -45,6 +45,12 @@ from torchrl_core.pipeline._device import (
     rng_states,
     set_rng_states,
     to_cpu,
+)
+from torchrl_core.pipeline._finite import (
+    MAX_CONSECUTIVE_SKIPS,
+    check_finite_frames,
+    check_non_finite_policy,
+    non_finite_loss_message,
 )
 from torchrl_core.pipeline._run_dir import check_resumable, prepare_run_dir
 from torchrl_core.pipeline.outcome_diagnostics import evaluate_outcome_encoder
@@ -106,6 +112,10 @@ class OutcomeTrainingConfig:
             batch is sent (``"cpu"``, ``"cuda"``, ``"cuda:N"``, ``"mps"``); the frames stay in
             CPU memory. Files are written with CPU tensors, and a run may resume on another
             device (its numbers then differ from an uninterrupted run's).
+        on_non_finite: a non-finite loss ``"raise"`` s ``FloatingPointError`` naming the step,
+            the losses and the non-finite batch keys (default; the last checkpoint is intact),
+            or ``"skip"`` s that update (logged and counted; 10 skips in a row stop the run).
+            Non-finite demos are refused before training in both cases.
 
     Examples:
         A state-based run on one task: a single folder becomes a list, task names are
@@ -158,8 +168,10 @@ class OutcomeTrainingConfig:
     logger: str = "csv"
     seed: int = 0
     device: str = "cpu"
+    on_non_finite: str = "raise"
 
     def __post_init__(self) -> None:
+        check_non_finite_policy(self.on_non_finite)
         self.data = [
             str(p) for p in ([self.data] if isinstance(self.data, (str, Path)) else self.data)
         ]
@@ -264,6 +276,7 @@ def _pos_weight(setting: float | str | None, frames: TensorDictBase) -> float | 
 
 
 _RESUME_MAY_CHANGE = {
+    "on_non_finite",
     "max_steps",
     "max_minutes",
     "log_every",
@@ -271,6 +284,13 @@ _RESUME_MAY_CHANGE = {
     "logger",
     "device",
 }
+
+# checkpoint.pt: older ones carry no format and are read as version 1 (with a warning)
+_CHECKPOINT_FORMAT, _CHECKPOINT_FORMAT_VERSION = "torchrl_core.stage1_checkpoint", 1
+_BAD_CHECKPOINT = (
+    "Start this run again: overwrite=True (CLI: --overwrite; in a study, delete this "
+    "checkpoint.pt and rerun)."
+)
 
 
 def train_outcome_encoder(
@@ -301,6 +321,7 @@ def train_outcome_encoder(
     frames = build_outcome_frames(
         datasets, cfg.obs_key, window=cfg.window, num_points=cfg.num_points
     )
+    check_finite_frames(frames, "Stage I")
     train_frames, eval_frames = _split_frames(frames, cfg.eval_fraction)
     sampler = TerminalContrastiveSampler(
         train_frames,
@@ -334,12 +355,20 @@ def train_outcome_encoder(
         loss_module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay
     )
 
-    step, elapsed = 0, 0.0
+    step, elapsed, skipped, skipped_in_a_row = 0, 0.0, 0, 0
     logger_state = None
     if checkpoint_path is not None:
         # CPU tensors in the file; load_state_dict copies them onto the modules' device, and
         # the optimiser moves its state to its parameters' device
-        state = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
+        state = load_torch_file(
+            checkpoint_path,
+            what="Stage-I checkpoint",
+            fix=_BAD_CHECKPOINT,
+            format=_CHECKPOINT_FORMAT,
+            version=_CHECKPOINT_FORMAT_VERSION,
+            legacy_ok=True,
+            weights_only=False,
+        )
         check_resumable(state["config"], asdict(cfg), checkpoint_path, _RESUME_MAY_CHANGE)
         encoder.load_state_dict(state["encoder"])
         heads.load_state_dict(state["heads"])
@@ -362,6 +391,8 @@ def train_outcome_encoder(
     def save_checkpoint() -> None:
         atomic_torch_save(
             {
+                "format": _CHECKPOINT_FORMAT,
+                "format_version": _CHECKPOINT_FORMAT_VERSION,
                 "step": step,
                 "seconds": elapsed,
                 "encoder": to_cpu(encoder.state_dict()),
@@ -386,7 +417,17 @@ def train_outcome_encoder(
         if device.type != "cpu":
             batch = batch.to(device, non_blocking=True)  # host to device: safe without a sync
         metrics = loss_module(batch)
-        total = sum(v for k, v in metrics.items() if k.startswith("loss_"))
+        loss_keys = [k for k in metrics.keys() if k.startswith("loss_")]
+        total = sum(metrics[k] for k in loss_keys)
+        if not torch.isfinite(total):
+            message = non_finite_loss_message("Stage I", step + 1, metrics, loss_keys, batch)
+            skipped_in_a_row += 1
+            if cfg.on_non_finite == "raise" or skipped_in_a_row > MAX_CONSECUTIVE_SKIPS:
+                raise FloatingPointError(message)
+            skipped += 1
+            torchrl_logger.warning(f"{message} Update skipped (on_non_finite='skip').")
+            continue
+        skipped_in_a_row = 0
         optimizer.zero_grad(set_to_none=True)
         total.backward()
         optimizer.step()
@@ -428,6 +469,7 @@ def train_outcome_encoder(
         "steps": step,
         "train_seconds": round(elapsed, 1),
         "negative_mix_drawn": sampler.mix_report(),
+        "skipped_non_finite_updates": skipped,
         "train_frames": int(train_frames.shape[0]),
         "eval_frames": int(eval_frames.shape[0]),
     }

@@ -22,13 +22,13 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict
 from torch import nn
 from torchrl import torchrl_logger
 from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
-from torchrl_core._io import atomic_torch_save, atomic_write_text
+from torchrl_core._io import atomic_torch_save, atomic_write_text, load_torch_file
 from torchrl_core.data import ChunkWindowBuffer, DemoDataset
 from torchrl_core.data.dataset import find_demo_datasets, read_metadata
 from torchrl_core.data.generation import SEED_OFFSETS
@@ -47,6 +47,12 @@ from torchrl_core.pipeline._device import (
     rng_states,
     set_rng_states,
     to_cpu,
+)
+from torchrl_core.pipeline._finite import (
+    MAX_CONSECUTIVE_SKIPS,
+    check_finite_frames,
+    check_non_finite_policy,
+    non_finite_loss_message,
 )
 from torchrl_core.pipeline._run_dir import check_resumable, prepare_run_dir
 from torchrl_core.pipeline.evaluation import EvaluationResult, evaluate_policy
@@ -98,6 +104,11 @@ class PolicyTrainingConfig:
             the Meta-World envs step on the CPU and the batched env hands its observations to
             the policy on this device. Files are written with CPU tensors; a run may resume on
             another device (its numbers then differ from an uninterrupted run's).
+        on_non_finite: a non-finite loss ``"raise"`` s ``FloatingPointError`` before the update,
+            naming the step, the losses and the non-finite batch keys (default; the last
+            checkpoint is intact), or ``"skip"`` s that update (logged and counted; the step and
+            the LR schedule advance; 10 skips in a row stop the run). Non-finite demos (or
+            cached ``z_t``) are refused before training in both cases.
 
     Raises:
         ValueError: a count that is not a positive int, a negative ``eval_every``, or a goal
@@ -146,8 +157,10 @@ class PolicyTrainingConfig:
     logger: str = "csv"
     seed: int = 0
     device: str = "cpu"
+    on_non_finite: str = "raise"
 
     def __post_init__(self) -> None:
+        check_non_finite_policy(self.on_non_finite)
         self.data = [
             str(p) for p in ([self.data] if isinstance(self.data, (str, Path)) else self.data)
         ]
@@ -425,6 +438,7 @@ def _prepare_frames(
             OutcomeEmbeddingTransform(encoder, in_keys=[encoder_obs_key], batch_chunk=4096)(frames)
         if goal is not None:
             goal(frames)
+        check_finite_frames(frames, f"Stage III ({task} robot demos)")
         out.append(frames)
     return out
 
@@ -439,7 +453,20 @@ def _env_device(device: torch.device) -> torch.device | None:
 
 # ``epochs`` fixes the length of the cosine schedule, so a resumed run must keep it; the device
 # may change (a run started on a GPU resumes on a CPU and vice versa).
-_RESUME_MAY_CHANGE = {"max_minutes", "log_every", "checkpoint_every", "logger", "device"}
+_RESUME_MAY_CHANGE = {
+    "max_minutes",
+    "log_every",
+    "checkpoint_every",
+    "logger",
+    "device",
+    "on_non_finite",
+}
+# checkpoint.pt: older ones carry no format and are read as version 1 (with a warning)
+_CHECKPOINT_FORMAT, _CHECKPOINT_FORMAT_VERSION = "torchrl_core.stage3_checkpoint", 1
+_BAD_CHECKPOINT = (
+    "Start this run again: overwrite=True (CLI: --overwrite; in a study, delete this "
+    "checkpoint.pt and rerun)."
+)
 
 
 def _save_policy_file(
@@ -499,13 +526,16 @@ def load_policy(path: str | Path, map_location: Any = "cpu") -> PolicyBundle:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no policy file at {str(path)!r}.")
-    state = torch.load(path, map_location=map_location, weights_only=False)
+    fix = "Delete it and train it again (`torchrl-core train-policy`)."
+    state = load_torch_file(  # checksum verified before unpickling
+        path, what="policy file", fix=fix, map_location=map_location, weights_only=False
+    )
     if not isinstance(state, dict) or state.get("format") != POLICY_FORMAT:
         raise ValueError(f"{path} is not a torchrl_core policy file (format {POLICY_FORMAT!r}).")
     if state.get("format_version") != POLICY_FORMAT_VERSION:
         raise ValueError(
             f"{path} has policy format version {state.get('format_version')}; this torchrl_core "
-            f"reads version {POLICY_FORMAT_VERSION}."
+            f"reads version {POLICY_FORMAT_VERSION}. {fix}"
         )
     cfg = PolicyConfig.from_dict(state["policy_config"])
     # where map_location put the tensors (a str, a device, a dict or a function)
@@ -572,22 +602,6 @@ def _evaluate_tasks(
             env.close()
         results[task] = {"successes": res.successes, "episodes": res.episodes}
     return results
-
-
-def _non_finite_message(
-    step: int, metrics: TensorDictBase, loss_keys: list[str], batch: TensorDictBase
-) -> str:
-    bad_losses = [k for k in loss_keys if not torch.isfinite(metrics[k]).all()]
-    bad_inputs = [
-        str(k)
-        for k, v in batch.items(True, True)
-        if v.is_floating_point() and not torch.isfinite(v).all()
-    ]
-    return f"Stage III: non-finite loss at step {step + 1} ({', '.join(bad_losses)}); " + (
-        f"the batch has non-finite values in {bad_inputs}: check the demos."
-        if bad_inputs
-        else "the batch is finite: lower the learning rate (the last checkpoint is intact)."
-    )
 
 
 def train_policy(
@@ -665,7 +679,15 @@ def train_policy(
     if checkpoint_path is not None:
         # CPU tensors in the file; load_state_dict copies them onto the modules' device, and
         # the optimiser moves its state to its parameters' device
-        state = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
+        state = load_torch_file(
+            checkpoint_path,
+            what="Stage-III checkpoint",
+            fix=_BAD_CHECKPOINT,
+            format=_CHECKPOINT_FORMAT,
+            version=_CHECKPOINT_FORMAT_VERSION,
+            legacy_ok=True,
+            weights_only=False,
+        )
         check_resumable(state["config"], cfg.to_dict(), checkpoint_path, _RESUME_MAY_CHANGE)
         policy.load_state_dict(state["policy"])
         if ema is not None:
@@ -694,6 +716,8 @@ def train_policy(
     def save_checkpoint() -> None:
         atomic_torch_save(
             {
+                "format": _CHECKPOINT_FORMAT,
+                "format_version": _CHECKPOINT_FORMAT_VERSION,
                 "step": step,
                 "seconds": elapsed,
                 "policy": to_cpu(policy.state_dict()),
@@ -742,6 +766,7 @@ def train_policy(
     )
     start = time.perf_counter() - elapsed
     loss_keys = None
+    skipped = skipped_in_a_row = 0
     while step < total_steps and (budget is None or elapsed < budget):
         policy.train()
         batch = buffer.sample()
@@ -750,14 +775,22 @@ def train_policy(
         metrics = loss_module(policy.loss_inputs(batch))
         loss_keys = loss_keys or [k for k in metrics.keys() if k.startswith("loss_")]
         total = sum(metrics[k] for k in loss_keys)
-        if not torch.isfinite(total):
-            # stop before the update: a NaN step would silently corrupt the weights and the EMA
-            raise FloatingPointError(_non_finite_message(step, metrics, loss_keys, batch))
-        optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        optimizer.step()
+        finite = bool(torch.isfinite(total))
+        if not finite:
+            # never update on it: a NaN step would silently corrupt the weights and the EMA
+            message = non_finite_loss_message("Stage III", step + 1, metrics, loss_keys, batch)
+            skipped_in_a_row += 1
+            if cfg.on_non_finite == "raise" or skipped_in_a_row > MAX_CONSECUTIVE_SKIPS:
+                raise FloatingPointError(message)
+            skipped += 1
+            torchrl_logger.warning(f"{message} Update skipped (on_non_finite='skip').")
+        else:
+            skipped_in_a_row = 0
+            optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            optimizer.step()
         scheduler.step()
-        if ema is not None:
+        if ema is not None and finite:
             ema.update_parameters(policy)
         step += 1
         elapsed = time.perf_counter() - start
