@@ -67,3 +67,19 @@ def test_every_api_page_exists() -> None:
     for package in PACKAGES:
         page = ROOT / "docs" / "api" / f"{package}.md"
         assert page.exists() and f"torchrl_core.{package}" in page.read_text(), page
+
+
+def test_architecture_page_names_only_what_exists() -> None:
+    """The packages table of docs/architecture.md stays true to the code."""
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    rows = re.findall(r"^\| `(torchrl_core\.[a-z_]+)` \| (.+) \|$", text, flags=re.MULTILINE)
+    assert len(rows) >= 7
+    missing = []
+    for package, names in rows:
+        if package == "torchrl_core.cli":
+            continue
+        module = importlib.import_module(package)
+        for name in re.findall(r"`([A-Za-z_][A-Za-z0-9_]*)`", names):
+            if not hasattr(module, name):
+                missing.append(f"{package}.{name}")
+    assert not missing, f"docs/architecture.md names what does not exist: {missing}"
