@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
+import pickle
 import sys
 from collections.abc import Sequence
 
@@ -549,7 +551,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from torchrl_core.pipeline.policy_training import load_policy
     from torchrl_core.pipeline.results import wilson_interval
 
-    bundle = load_policy(args.policy, map_location=resolve_device(args.device))
+    try:
+        bundle = load_policy(args.policy, map_location=resolve_device(args.device))
+    except (pickle.UnpicklingError, EOFError) as err:  # garbage where a policy.pt should be
+        raise ValueError(f"{args.policy!r} is not a readable policy file: {err}") from err
     tasks = args.tasks or bundle.tasks
     results = {}
     for task in tasks:
@@ -615,12 +620,18 @@ def _print_study(result: dict) -> None:
 def _cmd_study(args: argparse.Namespace) -> int:
     from torchrl_core.pipeline.study import load_study_config, run_study
 
-    cfg = load_study_config(args.config)
+    try:
+        cfg = load_study_config(args.config)
+    except json.JSONDecodeError as err:
+        raise ValueError(f"--config {args.config!r} is not valid JSON: {err}") from err
     if args.device is not None:
         from torchrl_core.pipeline._device import check_device_name
 
         cfg.device = check_device_name(args.device)
     out = args.out or os.path.join("runs", cfg.name)
+    unknown = sorted(set(args.only or ()) - set(cfg.methods))
+    if unknown:  # before run_study creates the study folder
+        raise ValueError(f"--only: methods {unknown} are not in the study's {cfg.methods}.")
     result = run_study(
         cfg, out, progress=not args.no_progress, max_cells=args.max_cells, only_methods=args.only
     )
@@ -752,23 +763,83 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# Numeric options checked before a command starts (argparse only checks their type), so that a
+# bad value fails at once with the option's name rather than minutes later inside a job.
+_AT_LEAST_ONE = (
+    "window",
+    "num_negatives",
+    "num_step_frames",
+    "workers",
+    "checkpoint_every",
+    "max_demos",
+    "episodes",
+    "envs",
+    "max_steps",
+    "num_clusters",
+    "top_k",
+    "max_cells",
+)
+_AT_LEAST_ZERO = ("seed", "eval_every")
+_POSITIVE_NUMBER = ("lr", "temperature", "minutes")
+_NON_NEGATIVE_NUMBER = ("lambda_nce", "lambda_ttg", "lambda_term")
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    """Raises a :class:`ValueError` naming the first option with an out-of-range value."""
+
+    def flag(name: str) -> str:
+        return "--" + name.replace("_", "-")
+
+    for name in _AT_LEAST_ONE + _AT_LEAST_ZERO:
+        value = getattr(args, name, None)
+        low = 1 if name in _AT_LEAST_ONE else 0
+        if isinstance(value, int) and value < low:
+            raise ValueError(f"{flag(name)} must be an integer >= {low}, got {value}.")
+    for name in _POSITIVE_NUMBER + _NON_NEGATIVE_NUMBER:
+        value = getattr(args, name, None)
+        if value is None:
+            continue
+        positive = name in _POSITIVE_NUMBER
+        if not math.isfinite(value) or value < 0 or (positive and value == 0):
+            need = "> 0" if positive else ">= 0"
+            raise ValueError(f"{flag(name)} must be a finite number {need}, got {value}.")
+    for size in getattr(args, "down_dims", None) or ():
+        if size < 1:
+            raise ValueError(f"--down-dims must be positive integers, got {args.down_dims}.")
+
+
+def _one_line(err: BaseException) -> str:
+    """The error's message on one line (a KeyError's without the quotes ``str`` adds)."""
+    text = err.args[0] if isinstance(err, KeyError) and err.args else str(err)
+    return " ".join(str(text).split()) or type(err).__name__
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``torchrl-core``; returns the exit status."""
+    """Entry point of ``torchrl-core``; returns the exit status.
+
+    Bad input (an unknown task, an out-of-range option, a missing or unreadable file, a missing
+    optional dependency) gives exit status 2 and a one-line ``torchrl-core <command>: error:
+    ...`` on stderr, never a traceback; usage errors are argparse's (exit status 2).
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 2
     try:
+        _check_args(args)
         return args.func(args)
     except (
         ValueError,
-        FileExistsError,
-        FileNotFoundError,
+        OSError,  # FileExistsError, FileNotFoundError, PermissionError, IsADirectoryError...
+        KeyError,
         RuntimeError,
         FloatingPointError,
+        EOFError,
+        pickle.UnpicklingError,  # a torch file that is not one
+        ImportError,  # an optional extra that is not installed
     ) as err:
-        print(f"torchrl-core {args.command}: error: {err}", file=sys.stderr)
+        print(f"torchrl-core {args.command}: error: {_one_line(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(

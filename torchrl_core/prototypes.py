@@ -35,6 +35,12 @@ from torch import nn
 from torchrl import torchrl_logger
 
 from torchrl_core._io import atomic_torch_save
+from torchrl_core._validation import (
+    check_int,
+    check_module_has_data,
+    check_nested_key,
+    check_tensor,
+)
 from torchrl_core.data.dataset import DemoDataset, find_demo_datasets, read_metadata
 from torchrl_core.data.terminal_sampler import DEFAULT_TERMINAL_WINDOW, build_outcome_frames
 from torchrl_core.envs.tasks import resolve_task_name, task_id
@@ -62,6 +68,7 @@ drawn with the seed (the three rows of the paper's Table 4)."""
 Method = Literal["topk", "mean", "random"]
 
 _NORM_EPS = 1e-12
+_MAX_SEED = 2**32 - 1
 
 
 # --------------------------------------------------------------------------------------------
@@ -127,6 +134,7 @@ class GoalPrototypeFit:
 def _check_embeddings(embeddings: Any) -> torch.Tensor:
     if not isinstance(embeddings, torch.Tensor):
         raise TypeError(f"embeddings must be a torch.Tensor, got {type(embeddings).__name__}.")
+    check_tensor(embeddings, "embeddings")
     if embeddings.ndim != 2:
         raise ValueError(
             f"embeddings must be a 2-D [N, D] tensor, got shape {tuple(embeddings.shape)}."
@@ -152,7 +160,7 @@ def _check_int(name: str, value: Any, minimum: int = 1) -> int:
 
 def _normalise(v: torch.Tensor, what: str) -> torch.Tensor:
     norm = v.norm(dim=-1, keepdim=True)
-    if bool((norm < _NORM_EPS).any()):
+    if bool((norm.double() < _NORM_EPS).any()):  # in float64: 1e-12 is 0 in float16
         raise ValueError(
             f"{what} has zero norm and cannot be L2-normalised (the embeddings cancel out)."
         )
@@ -203,9 +211,13 @@ def fit_goal_prototype(
         tensor([0.7071, 0.7071, 0.0000, 0.0000])
     """
     x = _check_embeddings(embeddings)
-    if method not in PROTOTYPE_METHODS:
+    if not isinstance(method, str) or method not in PROTOTYPE_METHODS:
         raise ValueError(f"unknown method {method!r}; accepted values: {PROTOTYPE_METHODS}.")
     _check_int("seed", seed, minimum=0)
+    if seed > _MAX_SEED:  # scikit-learn's random_state range
+        raise ValueError(f"seed must be an integer in [0, {_MAX_SEED}], got {seed}.")
+    if n_init != "auto":
+        _check_int("n_init", n_init)
     n = x.shape[0]
     if method == "mean":
         proto = _normalise(x.mean(0), "the mean of the embeddings")
@@ -301,7 +313,10 @@ def build_goal_prototype(
     Raises:
         ValueError: an unknown method; empty, non-2-D or non-finite embeddings;
             ``num_clusters`` > N ("K larger than the number of embeddings"); ``top_k`` outside
-            ``[1, num_clusters]``; embeddings whose mean is zero.
+            ``[1, num_clusters]``; embeddings whose mean is zero; ``seed`` outside
+            ``[0, 2**32 - 1]`` (scikit-learn's range); ``n_init`` neither ``"auto"`` nor an
+            int >= 1; embeddings on the ``"meta"`` device.
+        TypeError: embeddings that are not a tensor.
 
     Examples:
         Three tight clusters of sizes 5, 3 and 1 near three axes:
@@ -376,7 +391,12 @@ def terminal_embeddings(
         ``[N, D]`` float embeddings on the CPU, in frame order (episode by episode).
 
     Raises:
-        ValueError: no successful terminal frame in the input.
+        ValueError: no successful terminal frame in the input; empty frames; an
+            ``"is_terminal"`` that is not ``[F]`` / ``[F, 1]``; an encoder output that is not
+            ``[N, D]``; tensors or an encoder on the ``"meta"`` device.
+        TypeError: an encoder that is not an ``nn.Module``; input that is not a dataset,
+            a TensorDict or a list of them; a bad ``obs_key`` or ``batch_size``.
+        KeyError: frames without ``obs_key``.
 
     Examples:
         >>> import torch
@@ -390,15 +410,26 @@ def terminal_embeddings(
         >>> terminal_embeddings(f_phi, frames, obs_key="state").shape
         torch.Size([3, 64])
     """
+    if not isinstance(encoder, nn.Module):
+        raise TypeError(f"encoder must be a torch.nn.Module, got {type(encoder).__name__}.")
+    check_module_has_data(encoder, "encoder")
+    check_nested_key(obs_key, "obs_key", owner="terminal_embeddings")
+    check_int(batch_size, "batch_size", minimum=1, owner="terminal_embeddings")
     if _is_frames(dataset_or_frames):
-        frames = dataset_or_frames
-    else:
-        datasets = (
-            [dataset_or_frames]
-            if isinstance(dataset_or_frames, (DemoDataset, TensorDictBase))
-            else list(dataset_or_frames)
+        frames = _check_frames(dataset_or_frames, obs_key)
+    elif isinstance(dataset_or_frames, (DemoDataset, TensorDictBase)):
+        frames = build_outcome_frames(
+            [dataset_or_frames], obs_key, window=window, num_points=num_points
         )
-        frames = build_outcome_frames(datasets, obs_key, window=window, num_points=num_points)
+    elif isinstance(dataset_or_frames, Iterable) and not isinstance(dataset_or_frames, str):
+        frames = build_outcome_frames(
+            list(dataset_or_frames), obs_key, window=window, num_points=num_points
+        )
+    else:
+        raise TypeError(
+            "dataset_or_frames must be a DemoDataset, a TensorDict (steps or outcome frames) or "
+            f"a list of them, got {type(dataset_or_frames).__name__}."
+        )
     terminal = frames.get("is_terminal").reshape(frames.shape[0], -1)[:, 0] > 0.5
     if not bool(terminal.any()):
         raise ValueError(
@@ -413,7 +444,34 @@ def terminal_embeddings(
         z = embed_frames(encoder, obs, batch_size=batch_size)
     finally:
         encoder.train(was_training)
+    if z.ndim != 2 or z.shape[0] != obs.shape[0]:
+        raise ValueError(
+            f"the encoder returned shape {tuple(z.shape)} for {obs.shape[0]} observations of "
+            f"shape {tuple(obs.shape[1:])}; expected [{obs.shape[0]}, D]."
+        )
     return z.detach().float().cpu()
+
+
+def _check_frames(frames: TensorDictBase, obs_key: NestedKey) -> TensorDictBase:
+    """Outcome frames (``"is_terminal"`` present) checked for what :func:`terminal_embeddings` reads."""
+    if frames.batch_dims != 1 or frames.shape[0] == 0:
+        raise ValueError(
+            f"outcome frames must be a non-empty [F] TensorDict, got batch size "
+            f"{tuple(frames.batch_size)}."
+        )
+    if obs_key not in frames.keys(True):
+        raise KeyError(
+            f"the outcome frames have no {obs_key!r} (they hold "
+            f"{sorted(map(str, frames.keys(True, True)))}); pass obs_key=."
+        )
+    terminal = check_tensor(frames.get("is_terminal"), "is_terminal")
+    check_tensor(frames.get(obs_key), repr(obs_key))
+    if terminal.shape not in (frames.shape, (*frames.shape, 1)) or terminal.is_complex():
+        raise ValueError(
+            f"'is_terminal' of the outcome frames must be [F] or [F, 1] (F={frames.shape[0]}), "
+            f"real-valued, got shape {tuple(terminal.shape)} and dtype {terminal.dtype}."
+        )
+    return frames
 
 
 # --------------------------------------------------------------------------------------------
@@ -509,6 +567,13 @@ class GoalPrototypeBank:
         centres: Mapping[str, torch.Tensor] | None = None,
         metadata: Mapping[str, Any] | None = None,
     ) -> None:
+        for what, value in (
+            ("prototypes", prototypes),
+            ("centres", centres),
+            ("metadata", metadata),
+        ):
+            if value is not None and not isinstance(value, Mapping):
+                raise TypeError(f"{what} must be a mapping, got {type(value).__name__}.")
         if not prototypes:
             raise ValueError("a GoalPrototypeBank needs at least one task.")
         protos: dict[str, torch.Tensor] = {}
@@ -521,6 +586,7 @@ class GoalPrototypeBank:
                     f"the prototype of {name!r} must be a non-empty 1-D [D] tensor, got "
                     f"{getattr(proto, 'shape', type(proto).__name__)}."
                 )
+            check_tensor(proto, f"the prototype of {name!r}")
             if not bool(torch.isfinite(proto).all()):
                 raise ValueError(f"the prototype of {name!r} holds non-finite values.")
             protos[name] = proto.detach()
@@ -536,6 +602,7 @@ class GoalPrototypeBank:
             name = resolve_task_name(task)
             if name not in self._prototypes:
                 raise ValueError(f"centres given for {name!r}, which has no prototype.")
+            check_tensor(c, f"the centres of {name!r}")
             if c.ndim != 2 or c.shape[1] != self._dim or c.shape[0] == 0:
                 raise ValueError(
                     f"the centres of {name!r} must be [k, {self._dim}], got {tuple(c.shape)}."

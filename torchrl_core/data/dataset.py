@@ -94,7 +94,7 @@ def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
         FileNotFoundError: No demo dataset at ...missing: the path does not exist.
         >>> shutil.rmtree(root)
     """
-    path = Path(path)
+    path = _as_path(path)
     if not path.exists():
         raise FileNotFoundError(f"No demo dataset at {path}: the path does not exist.")
     meta_file = path / _METADATA
@@ -105,7 +105,7 @@ def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
         )
     try:
         meta = json.loads(meta_file.read_text())
-    except json.JSONDecodeError as err:
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise DatasetFormatError(f"{meta_file} is not valid JSON: {err}") from err
     if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
         raise DatasetFormatError(
@@ -119,6 +119,17 @@ def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
             f"{FORMAT_VERSION} only. Regenerate it with `torchrl-core generate ... --overwrite`."
         )
     return meta
+
+
+def _as_path(path: Any) -> Path:
+    """``path`` as a :class:`Path`, refusing what cannot name a folder (clear errors)."""
+    if not isinstance(path, (str, os.PathLike)):
+        raise TypeError(
+            f"a dataset path must be a str or os.PathLike, got {type(path).__name__} ({path!r})."
+        )
+    if "\0" in os.fspath(path):
+        raise ValueError(f"a dataset path cannot hold a NUL character, got {path!r}.")
+    return Path(path)
 
 
 def _is_demo_dataset(path: Path) -> bool:
@@ -275,9 +286,17 @@ class DemoDataset(BaseDatasetExperienceReplay):
         sampler: Sampler | None = None,
         transform: Transform | Callable | None = None,
     ) -> None:
-        self.root = Path(path)
+        self.root = _as_path(path)
         self.metadata = read_metadata(self.root)
-        storage = TensorStorage(TensorDict.load_memmap(self.data_path))
+        try:
+            steps = TensorDict.load_memmap(self.data_path)
+        except (OSError, ValueError, KeyError, RuntimeError) as err:  # e.g. data/meta.json lost
+            raise DatasetFormatError(
+                f"{self.data_path} is not a readable memory-mapped TensorDict ({err!r}). "
+                "Regenerate the dataset (`torchrl-core generate ... --overwrite`)."
+            ) from err
+        _check_episode_entries(self.metadata, self.root, len(steps) if steps.batch_dims else 0)
+        storage = TensorStorage(steps)
         super().__init__(
             storage=storage,
             sampler=sampler,
@@ -302,24 +321,34 @@ class DemoDataset(BaseDatasetExperienceReplay):
         """All steps, ``[num_steps]`` (memory-mapped)."""
         return self._storage._storage
 
+    def _entry(self, name: str) -> Any:
+        if name not in self.metadata:
+            raise DatasetFormatError(
+                f"{self.root / _METADATA} has no {name!r} entry (datasets written by "
+                "`torchrl-core generate` have one)."
+            )
+        return self.metadata[name]
+
     @property
     def task(self) -> str:
-        return self.metadata["task"]
+        return self._entry("task")
 
     @property
     def kind(self) -> str:
-        return self.metadata["kind"]
+        return self._entry("kind")
 
     @property
     def num_episodes(self) -> int:
-        return int(self.metadata["num_episodes"])
+        return int(self._entry("num_episodes"))
 
     def episode(self, index: int) -> TensorDictBase:
         """The steps of episode ``index`` (0-based, in the order they were generated)."""
+        if isinstance(index, bool) or not isinstance(index, int):
+            raise TypeError(f"episode index must be an int, got {index!r}.")
         if not 0 <= index < self.num_episodes:
             raise IndexError(f"episode {index} out of range [0, {self.num_episodes}).")
-        starts = self.metadata["episode_starts"]
-        lengths = self.metadata["episode_lengths"]
+        starts = self._entry("episode_starts")
+        lengths = self._entry("episode_lengths")
         return self.data[starts[index] : starts[index] + lengths[index]]
 
     def episodes(self) -> Iterator[TensorDictBase]:
@@ -328,10 +357,46 @@ class DemoDataset(BaseDatasetExperienceReplay):
             yield self.episode(i)
 
     def __repr__(self) -> str:
+        meta = self.metadata
         return (
-            f"{type(self).__name__}(path={str(self.root)!r}, task={self.task!r}, "
-            f"kind={self.kind!r}, episodes={self.num_episodes}, steps={len(self)})"
+            f"{type(self).__name__}(path={str(self.root)!r}, task={meta.get('task')!r}, "
+            f"kind={meta.get('kind')!r}, episodes={meta.get('num_episodes')}, steps={len(self)})"
         )
+
+
+def _check_episode_entries(meta: Mapping[str, Any], root: Path, num_steps: int) -> None:
+    """The metadata entries a :class:`DemoDataset` reads, where present, are well formed and
+    agree with the ``num_steps`` stored steps (a clear error rather than a wrong slice later)."""
+    where = root / _METADATA
+
+    def bad(what: str) -> DatasetFormatError:
+        return DatasetFormatError(
+            f"{where}: {what}. Regenerate the dataset (`torchrl-core generate ... --overwrite`)."
+        )
+
+    if "task" in meta and not isinstance(meta["task"], str):
+        raise bad(f"'task' must be a task name, got {meta['task']!r}")
+    if "kind" in meta and meta["kind"] not in DEMO_KINDS:
+        raise bad(f"'kind' must be one of {DEMO_KINDS}, got {meta['kind']!r}")
+
+    def is_count(v: Any) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+    num = meta.get("num_episodes")
+    if "num_episodes" in meta and not is_count(num):
+        raise bad(f"'num_episodes' must be an integer >= 0, got {num!r}")
+    starts, lengths = meta.get("episode_starts"), meta.get("episode_lengths")
+    if num is None or (starts is None and lengths is None):
+        return
+    for name, values in (("episode_starts", starts), ("episode_lengths", lengths)):
+        if not isinstance(values, list) or len(values) != num or not all(map(is_count, values)):
+            raise bad(f"{name!r} must be a list of {num} integers >= 0, got {values!r:.80}")
+    for i, (start, length) in enumerate(zip(starts, lengths, strict=True)):
+        if start + length > num_steps:
+            raise bad(
+                f"episode {i} spans steps [{start}, {start + length}) but the data hold "
+                f"{num_steps} steps"
+            )
 
 
 def _episode_bounds(episode_ids: torch.Tensor) -> tuple[list[int], list[int]]:

@@ -21,6 +21,7 @@ observations of other tasks. This module turns demo datasets into that form, Tor
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -30,6 +31,7 @@ from torchrl.data import ReplayBuffer
 from torchrl.data.replay_buffers import Sampler, Storage, TensorStorage
 from torchrl.envs.transforms import Transform
 
+from torchrl_core._validation import check_int, check_nested_key, check_tensor
 from torchrl_core.data.dataset import DemoDataset
 
 __all__ = [
@@ -91,8 +93,12 @@ def build_outcome_frames(
         success, 1 non-terminal, 2 terminal of a failure).
 
     Raises:
-        ValueError: ``window`` < 1 or longer than an episode; no dataset.
-        KeyError: a dataset without ``obs_key``.
+        ValueError: ``window`` < 1 or longer than an episode; no dataset; a dataset that is
+            empty or not ``[num_steps]``; observations of different shapes across datasets.
+        KeyError: a dataset without ``obs_key``, ``("next", obs_key)``, ``"episode"``,
+            ``"task_id"`` or ``"episode_success"``.
+        TypeError: ``datasets`` is not a sequence of DemoDatasets / TensorDicts; a bad
+            ``obs_key``.
 
     Examples:
         A successful and a failed demo of 4 steps each (5 observations each, the final
@@ -118,21 +124,18 @@ def build_outcome_frames(
         >>> frames["ttg_valid"].squeeze(-1).tolist() == [True] * 5 + [False] * 5
         True
     """
-    if not isinstance(window, int) or window < 1:
+    if isinstance(window, bool) or not isinstance(window, int) or window < 1:
         raise ValueError(f"window (w) must be a positive integer, got {window!r}.")
-    if not datasets:
-        raise ValueError("build_outcome_frames needs at least one dataset.")
-    if num_points is not None and (not isinstance(num_points, int) or num_points < 1):
+    datasets = _check_datasets(datasets)
+    if num_points is not None and (
+        isinstance(num_points, bool) or not isinstance(num_points, int) or num_points < 1
+    ):
         raise ValueError(f"num_points must be a positive integer, got {num_points!r}.")
+    check_nested_key(obs_key, "obs_key", owner="build_outcome_frames")
     chunks = []
     uid = 0
-    for ds in datasets:
-        data = ds.data if isinstance(ds, DemoDataset) else ds
-        if obs_key not in data.keys(True):
-            raise KeyError(
-                f"Observation key {obs_key!r} is not in the dataset "
-                f"{getattr(ds, 'root', '')} (it has {sorted(map(str, data.keys()))}); pass obs_key=."
-            )
+    for index, ds in enumerate(datasets):
+        data = _check_demo_data(ds, index, obs_key)
         _, counts = torch.unique_consecutive(data["episode"], return_counts=True)
         for episode in data.split(counts.tolist()):
             obs = _episode_observations(episode, obs_key)
@@ -175,7 +178,70 @@ def build_outcome_frames(
                 )
             )
             uid += 1
+    shapes = {tuple(c.get(obs_key).shape[1:]) for c in chunks}
+    if len(shapes) > 1:
+        raise ValueError(
+            f"the datasets' {obs_key!r} observations differ in shape: {sorted(shapes)}; "
+            "Stage I needs one observation shape (same obs settings, same num_points)."
+        )
     return torch.cat(chunks)
+
+
+_FRAME_KEYS = ("episode", "task_id", "episode_success")
+
+
+def _check_datasets(datasets: Any) -> list:
+    """``datasets`` as a non-empty list of DemoDatasets / TensorDicts (clear errors otherwise)."""
+    if isinstance(datasets, (DemoDataset, TensorDictBase)):
+        raise TypeError(
+            f"datasets must be a sequence of DemoDataset or TensorDict, got one "
+            f"{type(datasets).__name__}: wrap it in a list, [dataset]."
+        )
+    if isinstance(datasets, (str, bytes)) or not isinstance(datasets, Sequence):
+        raise TypeError(
+            "datasets must be a sequence of DemoDataset or TensorDict, got "
+            f"{type(datasets).__name__} ({datasets!r:.60})."
+        )
+    if not datasets:
+        raise ValueError("build_outcome_frames needs at least one dataset.")
+    return list(datasets)
+
+
+def _check_demo_data(ds: Any, index: int, obs_key: NestedKey) -> TensorDictBase:
+    """The steps of dataset ``index``, checked for what :func:`build_outcome_frames` reads."""
+    if not isinstance(ds, (DemoDataset, TensorDictBase)):
+        raise TypeError(
+            f"datasets[{index}] must be a DemoDataset or a TensorDict, got {type(ds).__name__}."
+        )
+    data = ds.data if isinstance(ds, DemoDataset) else ds
+    where = f"datasets[{index}]" + (f" ({ds.root})" if isinstance(ds, DemoDataset) else "")
+    if obs_key not in data.keys(True):
+        raise KeyError(
+            f"Observation key {obs_key!r} is not in the dataset "
+            f"{getattr(ds, 'root', '')} (it has {sorted(map(str, data.keys()))}); pass obs_key=."
+        )
+    next_key = ("next", *((obs_key,) if isinstance(obs_key, str) else obs_key))
+    missing = [k for k in (*_FRAME_KEYS, next_key) if k not in data.keys(True)]
+    if missing:
+        raise KeyError(
+            f"{where} lacks {missing}: Stage I reads {list(_FRAME_KEYS)} and {next_key!r} (the "
+            "final observation of each episode), as written by torchrl_core.data."
+        )
+    if data.batch_dims != 1 or data.shape[0] == 0:
+        raise ValueError(
+            f"{where} must hold steps along one batch dimension [num_steps > 0], got batch size "
+            f"{tuple(data.batch_size)}."
+        )
+    for key in (*_FRAME_KEYS, obs_key, next_key):
+        check_tensor(data.get(key), f"{where}[{key!r}]")
+    for key in ("episode", "task_id"):
+        value = data.get(key)
+        if value.shape != data.shape or value.dtype == torch.bool or value.is_complex():
+            raise ValueError(
+                f"{where}: {key!r} must be one integer per step, shape {tuple(data.shape)}, got "
+                f"shape {tuple(value.shape)} and dtype {value.dtype}."
+            )
+    return data
 
 
 class TerminalContrastiveSampler(Sampler):
@@ -202,6 +268,9 @@ class TerminalContrastiveSampler(Sampler):
     Raises:
         ValueError: no successful demo, an unknown source, or ``M`` larger than the negatives
             available to some task.
+        TypeError: ``frames`` that are not outcome frames, a ``negative_mix`` that is not a
+            mapping of finite numbers, a ``seed`` that is not an int.
+        KeyError: frames without ``"category"``, ``"task_id"`` or ``"episode_uid"``.
 
     Examples:
         One task with a successful and a failed demo (see :func:`build_outcome_frames`); the
@@ -248,11 +317,20 @@ class TerminalContrastiveSampler(Sampler):
         num_step_frames: int = 1,
         seed: int = 0,
     ) -> None:
-        if not isinstance(num_step_frames, int) or num_step_frames < 1:
+        if (
+            isinstance(num_step_frames, bool)
+            or not isinstance(num_step_frames, int)
+            or num_step_frames < 1
+        ):
             raise ValueError(
                 f"num_step_frames must be a positive integer, got {num_step_frames!r}."
             )
         self.num_step_frames = num_step_frames
+        if negative_mix is not None and not isinstance(negative_mix, Mapping):
+            raise TypeError(
+                "negative_mix must be a mapping {source: weight} over "
+                f"{NEGATIVE_SOURCES}, got {type(negative_mix).__name__}."
+            )
         mix = dict(
             negative_mix
             or {"non_terminal": 0.5, "failed_terminal": 0.25, "other_task_terminal": 0.25}
@@ -260,21 +338,45 @@ class TerminalContrastiveSampler(Sampler):
         unknown = set(mix) - set(NEGATIVE_SOURCES)
         if unknown:
             raise ValueError(
-                f"Unknown negative source(s) {sorted(unknown)}; accepted: {NEGATIVE_SOURCES}."
+                f"Unknown negative source(s) {sorted(unknown, key=repr)}; accepted: "
+                f"{NEGATIVE_SOURCES}."
             )
+        if not all(
+            isinstance(w, (int, float)) and not isinstance(w, bool) and math.isfinite(w)
+            for w in mix.values()
+        ):
+            raise TypeError(f"negative_mix weights must be finite numbers, got {mix}.")
         if any(w < 0 for w in mix.values()) or not any(w > 0 for w in mix.values()):
             raise ValueError(f"negative_mix weights must be >= 0 with one > 0, got {mix}.")
-        if not isinstance(num_negatives, int) or num_negatives < 1:
+        if (
+            isinstance(num_negatives, bool)
+            or not isinstance(num_negatives, int)
+            or num_negatives < 1
+        ):
             raise ValueError(
                 f"num_negatives (M) must be a positive integer, got {num_negatives!r}."
             )
         self.num_negatives = num_negatives
         self.negative_mix = {s: float(mix.get(s, 0.0)) for s in NEGATIVE_SOURCES}
+        seed = check_int(
+            seed, "seed", minimum=-(2**63), maximum=2**64 - 1, owner=type(self).__name__
+        )
         self._generator = torch.Generator().manual_seed(seed)
         self._index_frames(frames)
         self.source_counts = torch.zeros(len(NEGATIVE_SOURCES), dtype=torch.long)
 
     def _index_frames(self, frames: TensorDictBase) -> None:
+        if not isinstance(frames, TensorDictBase) or frames.batch_dims != 1:
+            raise TypeError(
+                "frames must be the [F] TensorDict of build_outcome_frames, got "
+                f"{type(frames).__name__} {tuple(getattr(frames, 'shape', ()))}."
+            )
+        missing = [k for k in ("category", "task_id", "episode_uid") if k not in frames.keys()]
+        if missing:
+            raise KeyError(
+                f"frames lack {missing}: build them with build_outcome_frames (it has "
+                f"{sorted(map(str, frames.keys()))})."
+            )
         category, task, uid = frames["category"], frames["task_id"], frames["episode_uid"]
         terminal = category == _TERMINAL
         self.tasks = sorted(int(t) for t in task[terminal].unique())
@@ -334,6 +436,7 @@ class TerminalContrastiveSampler(Sampler):
         return row, sources
 
     def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
+        check_int(batch_size, "batch_size", minimum=1, owner=type(self).__name__)
         if len(storage) != self._num_frames:
             raise RuntimeError(
                 f"The storage holds {len(storage)} frames but the sampler indexed {self._num_frames}: "
@@ -463,6 +566,7 @@ def make_terminal_contrastive_buffer(
         >>> bool((batch["anchor", "state"][:, 0] >= 3).all())  # the last w = 2 observations
         True
     """
+    check_int(batch_size, "batch_size", minimum=1, owner="make_terminal_contrastive_buffer")
     frames = build_outcome_frames(datasets, obs_key, window=window, num_points=num_points)
     sampler = TerminalContrastiveSampler(
         frames,

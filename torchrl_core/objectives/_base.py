@@ -10,6 +10,8 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives.common import LossModule
 
+from torchrl_core._validation import check_tensor, run_encoder
+
 __all__: list[str] = []
 
 _REDUCTIONS = ("mean", "sum", "none")
@@ -122,6 +124,22 @@ class _OutcomeLoss(LossModule):
             raise self._missing(name)
         return value
 
+    def _check_not_empty(
+        self, tensordict: TensorDictBase, rows: torch.Tensor | None = None
+    ) -> None:
+        """Refuses an empty batch (no row to average over: the loss would be NaN or fail).
+
+        ``rows``, if given, is a per-row tensor ``[*B, ...]`` checked too (for a tensordict
+        without batch dimensions).
+        """
+        shape = tensordict.batch_size if rows is None else rows.shape[:-1]
+        if tensordict.batch_size.numel() == 0 or shape.numel() == 0:
+            raise ValueError(
+                f"{type(self).__name__}: the batch is empty (batch size "
+                f"{tuple(tensordict.batch_size)}, rows {tuple(shape)}); a loss needs at least "
+                "one row."
+            )
+
     def _embed(
         self,
         encoder: nn.Module,
@@ -135,9 +153,11 @@ class _OutcomeLoss(LossModule):
         z = tensordict.get(getattr(self.tensor_keys, embedding), default=None)
         if z is not None:
             return z
-        obs = tensordict.get(getattr(self.tensor_keys, observation), default=None)
+        key = getattr(self.tensor_keys, observation)
+        obs = tensordict.get(key, default=None)
         if obs is None:
             if not required:
                 return None
             raise self._missing(observation, embedding)
-        return encoder(obs)
+        check_tensor(obs, repr(key), owner=type(self).__name__)
+        return run_encoder(encoder, obs, repr(key), owner=type(self).__name__)

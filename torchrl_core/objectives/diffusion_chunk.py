@@ -19,6 +19,7 @@ from torchrl_core._chunk import (
     fill_padded,
     masked_mean_per_row,
 )
+from torchrl_core._validation import check_int
 from torchrl_core.objectives._base import _check_reduction, _OutcomeLoss
 
 __all__ = ["DiffusionChunkLoss"]
@@ -121,8 +122,8 @@ class DiffusionChunkLoss(_OutcomeLoss):
         schedule: DiffusionScheduleConfig | None = None,
         reduction: Literal["mean", "sum", "none"] = "mean",
     ) -> None:
-        if int(horizon) < 1 or int(action_dim) < 1:
-            raise ValueError(f"horizon and action_dim must be >= 1, got {horizon}, {action_dim}.")
+        horizon = check_int(horizon, "horizon", minimum=1, owner=type(self).__name__)
+        action_dim = check_int(action_dim, "action_dim", minimum=1, owner=type(self).__name__)
         super().__init__()
         self.net = net
         self.horizon = int(horizon)
@@ -158,6 +159,11 @@ class DiffusionChunkLoss(_OutcomeLoss):
         cond = self._require(tensordict, "condition")
         chunk = self._require(tensordict, "action")
         batch = check_condition(name, cond, k.condition)
+        if batch.numel() == 0:
+            raise ValueError(
+                f"{name}: the batch is empty (condition {k.condition!r} of shape "
+                f"{tuple(cond.shape)}); a loss needs at least one row."
+            )
         check_chunk(name, chunk, k.action, batch, self.horizon, self.action_dim)
         x0 = chunk.reshape(-1, self.horizon, self.action_dim).to(cond.dtype)
         cond = cond.reshape(x0.shape[0], -1)

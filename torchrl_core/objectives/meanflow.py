@@ -18,6 +18,7 @@ from torchrl_core._chunk import (
     fill_padded,
     masked_mean_per_row,
 )
+from torchrl_core._validation import check_int, check_number
 from torchrl_core.objectives._base import _check_reduction, _OutcomeLoss
 
 __all__ = ["MeanFlowLoss", "dispersive_loss"]
@@ -188,8 +189,18 @@ class MeanFlowLoss(_OutcomeLoss):
         dispersive_temperature: float = 0.5,
         dispersive_layer: str = "mid.1",
     ) -> None:
-        if int(horizon) < 1 or int(action_dim) < 1:
-            raise ValueError(f"horizon and action_dim must be >= 1, got {horizon}, {action_dim}.")
+        horizon = check_int(horizon, "horizon", minimum=1, owner=type(self).__name__)
+        action_dim = check_int(action_dim, "action_dim", minimum=1, owner=type(self).__name__)
+        for arg, value in (
+            ("flow_ratio", flow_ratio),
+            ("time_mu", time_mu),
+            ("time_sigma", time_sigma),
+            ("adaptive_p", adaptive_p),
+            ("adaptive_c", adaptive_c),
+            ("dispersive_weight", dispersive_weight),
+            ("dispersive_temperature", dispersive_temperature),
+        ):
+            check_number(value, arg, owner=type(self).__name__)
         if dispersive_weight < 0 or not dispersive_temperature > 0:
             raise ValueError(
                 "dispersive_weight must be >= 0 and dispersive_temperature > 0, got "
@@ -346,6 +357,11 @@ class MeanFlowLoss(_OutcomeLoss):
         cond = self._require(tensordict, "condition")
         chunk = self._require(tensordict, "action")
         batch = check_condition(name, cond, k.condition)
+        if batch.numel() == 0:
+            raise ValueError(
+                f"{name}: the batch is empty (condition {k.condition!r} of shape "
+                f"{tuple(cond.shape)}); a loss needs at least one row."
+            )
         check_chunk(name, chunk, k.action, batch, self.horizon, self.action_dim)
         x = chunk.reshape(-1, self.horizon, self.action_dim).to(cond.dtype)
         cond = cond.reshape(x.shape[0], -1)

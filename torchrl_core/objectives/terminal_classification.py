@@ -13,6 +13,7 @@ from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torch import nn
 
+from torchrl_core._validation import check_number
 from torchrl_core.objectives._base import _as_module, _check_reduction, _OutcomeLoss, _prefixed
 from torchrl_core.objectives.time_to_goal import _like
 
@@ -92,8 +93,11 @@ class TerminalClassificationLoss(_OutcomeLoss):
         pos_weight: float | None = None,
         reduction: Literal["mean", "sum", "none"] = "mean",
     ) -> None:
-        if pos_weight is not None and not pos_weight > 0:
-            raise ValueError(f"pos_weight must be > 0 or None, got {pos_weight!r}.")
+        if pos_weight is not None:
+            try:
+                check_number(pos_weight, "pos_weight", positive=True)
+            except ValueError as err:
+                raise ValueError(f"{err.args[0][:-1]} (or None).") from None
         super().__init__()
         self.encoder = encoder
         self.terminal_head = _as_module(terminal_head, "terminal_head")
@@ -118,9 +122,11 @@ class TerminalClassificationLoss(_OutcomeLoss):
         Returns:
             A ``TensorDict(batch_size=[])`` with ``loss_terminal`` and ``terminal_accuracy``.
         """
+        self._check_not_empty(tensordict)
         target = self._require(tensordict, "is_terminal")
         z = self._embed(self.encoder, tensordict, "observation", "embedding")
         logit = self.terminal_head(z)
+        self._check_not_empty(tensordict, logit)
         target = _like(target, logit, "is_terminal").to(logit.dtype)
         pos_weight = None if self.pos_weight is None else self.pos_weight.to(logit.dtype)
         loss = F.binary_cross_entropy_with_logits(

@@ -13,6 +13,7 @@ from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torch import nn
 
+from torchrl_core._validation import integer_ids
 from torchrl_core.objectives._base import _check_reduction, _OutcomeLoss, _prefixed
 
 __all__ = ["TerminalNCELoss"]
@@ -211,7 +212,9 @@ class TerminalNCELoss(_OutcomeLoss):
             neg_sim = pos.new_zeros(pos.shape[0], 0)
             neg_valid = torch.zeros(neg_sim.shape, dtype=torch.bool, device=pos.device)
         logits = torch.cat([pos.unsqueeze(-1), neg_sim], -1) / self.temperature
-        keep = torch.cat([torch.ones_like(neg_valid[:, :1]), neg_valid], -1)
+        keep = torch.cat(
+            [torch.ones(len(pos), 1, dtype=torch.bool, device=pos.device), neg_valid], -1
+        )
         logits = logits.masked_fill(~keep, float("-inf"))
         row_loss = torch.logsumexp(logits, -1) - logits[:, 0]
         neg_best = torch.cat(
@@ -235,7 +238,9 @@ class TerminalNCELoss(_OutcomeLoss):
             A ``TensorDict(batch_size=[])`` with ``loss_nce``, ``nce_accuracy``,
             ``nce_pos_sim`` and ``nce_neg_sim``.
         """
+        self._check_not_empty(tensordict)
         h = self._embed(self.encoder, tensordict, "anchor", "anchor_embedding")
+        self._check_not_empty(tensordict, h)
         p = self._embed(self.encoder, tensordict, "positive", "positive_embedding")
         n = self._embed(
             self.encoder,
@@ -256,6 +261,12 @@ class TerminalNCELoss(_OutcomeLoss):
                 f"negatives embeddings must be [*B, M, D] for anchors [*B, D] = {tuple(h.shape)}, "
                 f"got {tuple(n.shape)}."
             )
+        if n is not None and n.shape[-2] == 0 and not self.in_batch_negatives:
+            raise ValueError(
+                f"{type(self).__name__}: the negatives {self.tensor_keys.negatives!r} hold M=0 "
+                "negatives per anchor and in_batch_negatives is off: InfoNCE needs negatives "
+                "(the loss would be 0)."
+            )
         batch_shape, dim = h.shape[:-1], h.shape[-1]
         h, p = self._unit(h).reshape(-1, dim), self._unit(p).reshape(-1, dim)
         if n is not None:
@@ -263,7 +274,11 @@ class TerminalNCELoss(_OutcomeLoss):
 
         others_valid = None
         if self.in_batch_negatives:
-            task = self._require(tensordict, "task_id").reshape(-1)
+            task = integer_ids(
+                self._require(tensordict, "task_id"),
+                repr(self.tensor_keys.task_id),
+                owner=type(self).__name__,
+            ).reshape(-1)
             if task.shape[0] != h.shape[0]:
                 raise ValueError(f"task_id has {task.shape[0]} entries for {h.shape[0]} anchors.")
             others_valid = task.unsqueeze(-1) != task.unsqueeze(0)  # same task -> masked out

@@ -13,6 +13,7 @@ from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torch import nn
 
+from torchrl_core._validation import check_number
 from torchrl_core.objectives._base import _as_module, _check_reduction, _OutcomeLoss, _prefixed
 
 __all__ = ["TimeToGoalLoss"]
@@ -114,8 +115,7 @@ class TimeToGoalLoss(_OutcomeLoss):
         beta: float = 1.0,
         reduction: Literal["mean", "sum", "none"] = "mean",
     ) -> None:
-        if not beta > 0:
-            raise ValueError(f"beta must be > 0, got {beta!r}.")
+        check_number(beta, "beta", positive=True)
         super().__init__()
         self.encoder = encoder
         self.ttg_head = _as_module(ttg_head, "ttg_head")

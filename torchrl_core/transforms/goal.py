@@ -11,6 +11,7 @@ from tensordict import NestedKey, TensorDictBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import Transform
 
+from torchrl_core._validation import check_int, check_nested_key, check_tensor, integer_ids
 from torchrl_core.transforms._utils import (
     describe_task_ids,
     missing_key_error,
@@ -55,7 +56,11 @@ class GoalTableTransform(Transform):
         ValueError: an unknown ``mode``; a table that is not ``[K, D]`` with ``K, D > 0``, or
             holds NaN or inf; a number of task ids other than ``K``; several rows and no
             ``task_ids`` (which row would serve which task?).
+        TypeError: a table or task ids that are not numbers (task names: map them with
+            :func:`torchrl_core.envs.task_id`); a key that is not a tensordict key.
         KeyError: (when called) a task id without a row, or no task id with a several-row table.
+        ValueError: (when called) task or episode ids that are not whole numbers (NaN, 18.5),
+            or on the ``"meta"`` device; duplicated ``task_ids``.
 
     Examples:
         Three tasks' goals (one-hot, ``D = 3``), as a transform on a batch of task ids:
@@ -99,13 +104,32 @@ class GoalTableTransform(Transform):
             raise ValueError(f"unknown mode {mode!r}; accepted: {GOAL_MODES}.")
         if isinstance(seed, bool) or not isinstance(seed, int):
             raise TypeError(f"seed must be an int, got {seed!r}.")
-        table = torch.as_tensor(table).detach()
+        owner = type(self).__name__
+        for name, key in (
+            ("out_key", out_key),
+            ("task_id_key", task_id_key),
+            ("episode_key", episode_key),
+        ):
+            check_nested_key(key, name, owner=owner)
+        if not isinstance(table, torch.Tensor):
+            try:
+                table = torch.as_tensor(table, dtype=torch.float32)
+            except (TypeError, ValueError, RuntimeError) as err:
+                raise TypeError(
+                    f"{owner}: the goal table must be a [K, D] tensor of floats, got "
+                    f"{type(table).__name__} ({err})."
+                ) from None
+        table = check_tensor(table, "the goal table", owner=owner).detach()
+        if table.is_complex() or table.dtype == torch.bool:
+            raise TypeError(f"{owner}: the goal table must be real numbers, got {table.dtype}.")
         if table.ndim != 2 or table.shape[0] == 0 or table.shape[1] == 0:
             raise ValueError(
                 f"the goal table must be [K, D] with K, D > 0, got {tuple(table.shape)}."
             )
         if not torch.isfinite(table).all():
             raise ValueError("the goal vectors contain NaN or inf.")
+        if task_ids is not None:
+            task_ids = _check_task_ids(task_ids, owner)
         if task_ids is not None and len(task_ids) != table.shape[0]:
             raise ValueError(f"{len(task_ids)} task ids for {table.shape[0]} goal vectors.")
         if task_ids is None and table.shape[0] != 1:
@@ -148,12 +172,19 @@ class GoalTableTransform(Transform):
     def goal_for(self, task_ids: torch.Tensor | int) -> torch.Tensor:
         """The goal vectors ``[*shape, D]`` of task ids ``[*shape]`` (``mode="prototype"``)."""
         table = self.table
-        ids = torch.as_tensor(task_ids, device=table.device)
+        owner = type(self).__name__
+        if not isinstance(task_ids, torch.Tensor):
+            try:
+                task_ids = torch.as_tensor(task_ids)
+            except (TypeError, ValueError, RuntimeError):
+                raise TypeError(
+                    f"{owner}: task ids must be ints or an integer tensor, got {task_ids!r}; "
+                    "map task names with torchrl_core.envs.task_id."
+                ) from None
+        ids = integer_ids(task_ids, "the task ids", owner=owner).to(table.device)
         if self.task_ids.numel() == 0:
             return table[0].expand(*ids.shape, self.embed_dim).clone()
-        if ids.is_floating_point():
-            ids = ids.round()
-        flat = ids.reshape(-1).to(torch.int64)
+        flat = ids.reshape(-1)
         match = flat[:, None] == self.task_ids[None, :]
         found = match.any(-1)
         if not bool(found.all()):
@@ -211,6 +242,7 @@ class GoalTableTransform(Transform):
                 "torchrl_core datasets, ('collector', 'traj_ids') for collector data)."
             )
         ids = per_entry(ids, tensordict.batch_size, repr(self.episode_key), type(self).__name__)
+        ids = integer_ids(ids, repr(self.episode_key), owner=type(self).__name__)
         goals = self.random_goal(ids).reshape(*tensordict.batch_size, self.embed_dim)
         return goals.to(ids.device)
 
@@ -226,12 +258,16 @@ class GoalTableTransform(Transform):
     # ------------------------------------------------------------- offline path (RB, direct)
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        """Writes the goal into the root and, when present, the ``"next"`` entry."""
-        next_tensordict.set(self.out_key, self._goals(next_tensordict))
+        """Writes the goal into the root and, when present, the ``"next"`` entry (both are
+        computed first: on an error the tensordict is left as it was)."""
+        goals = self._goals(next_tensordict)
         nxt = next_tensordict.get("next", None)
         if isinstance(nxt, TensorDictBase):
+            next_goals = self._goals(nxt, fallback=next_tensordict)
+        next_tensordict.set(self.out_key, goals)
+        if isinstance(nxt, TensorDictBase):
             nxt = nxt.copy()  # ReplayBuffer.extend hands the user's own "next" to the transform
-            nxt.set(self.out_key, self._goals(nxt, fallback=next_tensordict))
+            nxt.set(self.out_key, next_goals)
             next_tensordict.set("next", nxt)
         return next_tensordict
 
@@ -268,7 +304,8 @@ class GoalTableTransform(Transform):
                 ids = tensordict.get(self.episode_key, None)
             if ids is not None:  # e.g. TrajCounter's "traj_count": unique across workers
                 name = repr(self.episode_key)
-                ids = per_entry(ids, batch, name, type(self).__name__).cpu()[mask]
+                ids = per_entry(ids, batch, name, type(self).__name__)
+                ids = integer_ids(ids, name, owner=type(self).__name__).cpu()[mask]
             else:
                 ids = torch.arange(self._episodes_started, self._episodes_started + n)
                 self._episodes_started += n
@@ -310,9 +347,28 @@ class GoalTableTransform(Transform):
         )
 
 
+def _check_task_ids(task_ids: Any, owner: str) -> list[int]:
+    """``task_ids`` as a list of distinct ints (a sequence or a 1-D integer tensor)."""
+    if isinstance(task_ids, torch.Tensor):
+        task_ids = integer_ids(task_ids, "task_ids", owner=owner).reshape(-1).tolist()
+    if isinstance(task_ids, (str, bytes)) or not hasattr(task_ids, "__len__"):
+        raise TypeError(
+            f"{owner}: task_ids must be a sequence of int task ids, got {task_ids!r}; map task "
+            "names with torchrl_core.envs.task_id."
+        )
+    ids = [check_int(i, "each of task_ids", owner=owner) for i in task_ids]
+    if len(set(ids)) != len(ids):
+        dup = sorted({i for i in ids if ids.count(i) > 1})
+        raise ValueError(f"{owner}: task_ids must be distinct, got {dup} more than once.")
+    return ids
+
+
 def _as_vector(value: Any, what: str) -> torch.Tensor:
     if not isinstance(value, torch.Tensor):
         raise TypeError(f"{what} must be a torch.Tensor, got {type(value).__name__}.")
+    check_tensor(value, what)
+    if value.is_complex():
+        raise TypeError(f"{what} must hold real numbers, got {value.dtype}.")
     if value.ndim != 1 or value.numel() == 0:
         raise ValueError(f"{what} must be one vector [D], got shape {tuple(value.shape)}.")
     return value.detach().to("cpu", torch.float32)

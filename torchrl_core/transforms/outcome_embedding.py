@@ -10,6 +10,12 @@ from torch import nn
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import Transform
 
+from torchrl_core._validation import (
+    check_module_has_data,
+    check_nested_key,
+    check_tensor,
+    run_encoder,
+)
 from torchrl_core.transforms._utils import missing_key_error, module_device_dtype
 
 __all__ = ["OutcomeEmbeddingTransform"]
@@ -107,8 +113,16 @@ class OutcomeEmbeddingTransform(Transform):
         embed_dim: int | None = None,
         batch_chunk: int | None = None,
     ) -> None:
+        owner = type(self).__name__
+        for name, keys in (("in_keys", in_keys), ("out_keys", out_keys)):
+            if not isinstance(keys, (str, Sequence)):
+                raise TypeError(
+                    f"{owner}: {name} must be a key or a sequence of keys, got {keys!r}."
+                )
         in_keys = [in_keys] if isinstance(in_keys, str) else list(in_keys)
         out_keys = [out_keys] if isinstance(out_keys, str) else list(out_keys)
+        for key in (*in_keys, *out_keys):
+            check_nested_key(key, "each of in_keys and out_keys", owner=owner)
         if not in_keys:
             raise ValueError("OutcomeEmbeddingTransform needs at least one in_key.")
         if len(in_keys) != len(out_keys):
@@ -117,6 +131,7 @@ class OutcomeEmbeddingTransform(Transform):
             )
         if not isinstance(encoder, nn.Module):
             raise TypeError(f"encoder must be a torch.nn.Module, got {type(encoder).__name__}.")
+        check_module_has_data(encoder, "the encoder", owner=owner)
         encoder_dim = getattr(encoder, "embed_dim", None)
         if embed_dim is None:
             if encoder_dim is None:
@@ -151,23 +166,27 @@ class OutcomeEmbeddingTransform(Transform):
     # ------------------------------------------------------------------------------ encoding
 
     @torch.no_grad()
-    def encode(self, obs: torch.Tensor, batch_dims: int) -> torch.Tensor:
+    def encode(
+        self, obs: torch.Tensor, batch_dims: int, *, what: str = "observations"
+    ) -> torch.Tensor:
         """``[*batch, *obs_shape]`` (``batch_dims`` leading dims) -> ``[*batch, D]`` float32."""
         batch_shape, obs_shape = obs.shape[:batch_dims], obs.shape[batch_dims:]
         flat = obs.reshape(-1, *obs_shape)
-        z = self._run_encoder(flat)
+        z = self._run_encoder(flat, what)
         self._check_output(z, flat.shape[0], obs_shape)
         return z.to(device=obs.device, dtype=torch.float32).reshape(*batch_shape, self.embed_dim)
 
-    def _run_encoder(self, flat: torch.Tensor) -> torch.Tensor:
+    def _run_encoder(self, flat: torch.Tensor, what: str = "observations") -> torch.Tensor:
         device, dtype = module_device_dtype(self.encoder)
         if device is not None and flat.device != device:
             flat = flat.to(device)
         if dtype is not None and flat.is_floating_point() and flat.dtype != dtype:
             flat = flat.to(dtype)
+        owner = type(self).__name__
         if self.batch_chunk is None or flat.shape[0] <= self.batch_chunk:
-            return self.encoder(flat)
-        return torch.cat([self.encoder(part) for part in flat.split(self.batch_chunk)])
+            return run_encoder(self.encoder, flat, what, owner=owner)
+        parts = flat.split(self.batch_chunk)
+        return torch.cat([run_encoder(self.encoder, part, what, owner=owner) for part in parts])
 
     def _check_output(self, z: torch.Tensor, n: int, obs_shape: torch.Size) -> None:
         if z.ndim != 2 or z.shape[0] != n or z.shape[-1] != self.embed_dim:
@@ -177,23 +196,42 @@ class OutcomeEmbeddingTransform(Transform):
                 f"{self.embed_dim}, the size registered in the observation spec)."
             )
 
-    def _encode_td(self, tensordict: TensorDictBase, strict: bool) -> None:
+    def _encode_td(self, tensordict: TensorDictBase, strict: bool) -> dict:
+        """The embeddings ``{out_key: z}`` of ``tensordict``'s in_keys (nothing is written)."""
+        out = {}
         for in_key, out_key in zip(self.in_keys, self.out_keys, strict=True):
             value = tensordict.get(in_key, None)
             if value is None:
                 if strict and not self.missing_tolerance:
                     raise missing_key_error(type(self).__name__, in_key, tensordict)
                 continue
-            tensordict.set(out_key, self.encode(value, tensordict.batch_dims))
+            owner = type(self).__name__
+            check_tensor(value, repr(in_key), owner=owner)
+            if value.is_complex():
+                raise TypeError(
+                    f"{owner}: {in_key!r} has the complex dtype {value.dtype}; the encoder reads "
+                    "real observations."
+                )
+            out[out_key] = self.encode(value, tensordict.batch_dims, what=repr(in_key))
+        return out
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        """Encodes the root and, when it holds the in_keys, the ``"next"`` entry."""
-        self._encode_td(next_tensordict, strict=True)
+        """Encodes the root and, when it holds the in_keys, the ``"next"`` entry.
+
+        Everything is encoded before anything is written: on an error the tensordict is left
+        as it was.
+        """
+        root = self._encode_td(next_tensordict, strict=True)
         nxt = next_tensordict.get("next", None)
+        if isinstance(nxt, TensorDictBase):
+            nxt_out = self._encode_td(nxt, strict=False)
+        for key, z in root.items():
+            next_tensordict.set(key, z)
         if isinstance(nxt, TensorDictBase):
             # Shallow copy: ReplayBuffer.extend hands the user's own "next" to the transform.
             nxt = nxt.copy()
-            self._encode_td(nxt, strict=False)
+            for key, z in nxt_out.items():
+                nxt.set(key, z)
             next_tensordict.set("next", nxt)
         return next_tensordict
 

@@ -73,6 +73,10 @@ def embed_texts(texts: Sequence[str], model: str = DEFAULT_TEXT_MODEL) -> torch.
     """
     if isinstance(texts, str):
         raise TypeError("texts must be a sequence of strings, not a single string.")
+    if not isinstance(model, str):
+        raise TypeError(
+            f"model must be a str ({DEFAULT_TEXT_MODEL!r} or a model folder), got {model!r}."
+        )
     texts = list(texts)
     if not texts or not all(isinstance(t, str) and t.strip() for t in texts):
         raise ValueError("texts must be a non-empty sequence of non-empty strings.")
@@ -142,6 +146,12 @@ class TextGoalTransform(GoalTableTransform):
             ids, texts = None, [instructions]
         elif isinstance(instructions, Mapping):
             ids, texts = task_table(instructions, type(self).__name__)
+            for i, text in zip(ids, texts, strict=True):
+                if not isinstance(text, str) or not text.strip():
+                    raise ValueError(
+                        f"{type(self).__name__}: the instruction of task id {i} must be a "
+                        f"non-empty str, got {text!r}."
+                    )
         else:
             raise TypeError(
                 "instructions must be None, a str or a dict {task_id: str}, got "
