@@ -907,11 +907,9 @@ READS["nce_in_batch"] = READS["nce"]
 READS["all"] = READS["nce"] | READS["ttg"]
 
 
-@fuzz(120)
-@given(
-    batch=stage1_batches(),
-    which=st.sampled_from(["nce", "nce_in_batch", "ttg", "terminal", "all"]),
-)
+@pytest.mark.parametrize("which", ["nce", "nce_in_batch", "ttg", "terminal", "all"])
+@fuzz(30)
+@given(batch=stage1_batches())
 def test_stage1_losses(batch, which):
     td, corruption, key = batch
     enc = encoder_preset("state", in_dim=STATE_DIM, embed_dim=8).build_encoder()
@@ -999,8 +997,9 @@ UNET_MF = ConditionalUnet1D(
 )
 
 
-@fuzz(60)
-@given(batch=chunk_batches(), which=st.sampled_from(["diffusion", "meanflow"]))
+@pytest.mark.parametrize("which", ["diffusion", "meanflow"])
+@fuzz(35)
+@given(batch=chunk_batches())
 def test_stage3_losses(batch, which):
     td, corruption = batch
     if which == "diffusion":
@@ -1101,6 +1100,8 @@ METADATA_JSON = st.recursive(
             "empty_folder",
             "data_is_file",
             "metadata_is_folder",
+            "none",
+            "none",
             "none",
         ]
     ),
