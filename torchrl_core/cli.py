@@ -510,6 +510,8 @@ def _cmd_train_policy(args: argparse.Namespace) -> int:
     result = train_policy(
         cfg, resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress
     )
+    if os.environ.get("RANK", "0") != "0":  # under torchrun: rank 0 reports for all
+        return 0
     print(f"policy       -> {result.policy_path}")
     print(
         f"steps {result.steps} ({result.epochs} epochs) in {result.seconds:.0f} s "
@@ -601,8 +603,36 @@ def _add_study(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-cells", type=int, default=None, help="stop after this many cells")
     p.add_argument("--only", nargs="+", default=None, help="run only these methods' cells")
     _add_device(p, None, "overrides the config's 'device'; a study may resume on another one")
+    p.add_argument(
+        "--executor",
+        choices=["none", "processes", "local", "slurm"],
+        default="none",
+        help="run the cells as jobs: processes (this machine, --executor-option "
+        "max_workers=N), local or slurm (submitit; job files in OUT/jobs); none: one by one here",
+    )
+    p.add_argument(
+        "--executor-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an executor parameter (repeatable; submitit's, e.g. slurm_partition=gpu, "
+        "timeout_min=600, gpus_per_node=1); VALUE is read as JSON when it parses",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.set_defaults(func=_cmd_study)
+
+
+def _executor_options(items: list[str]) -> dict:
+    options = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--executor-option expects KEY=VALUE, got {item!r}.")
+        try:
+            options[key] = json.loads(value)
+        except json.JSONDecodeError:
+            options[key] = value
+    return options
 
 
 def _print_study(result: dict) -> None:
@@ -632,8 +662,25 @@ def _cmd_study(args: argparse.Namespace) -> int:
     unknown = sorted(set(args.only or ()) - set(cfg.methods))
     if unknown:  # before run_study creates the study folder
         raise ValueError(f"--only: methods {unknown} are not in the study's {cfg.methods}.")
+    executor = None
+    if args.executor != "none":
+        from torchrl_core.pipeline.distributed import make_study_executor
+
+        folder = None if args.executor == "processes" else os.path.join(out, "jobs")
+        options = _executor_options(args.executor_option)
+        try:
+            executor = make_study_executor(args.executor, folder, **options)
+        except ImportError as err:  # submitit missing: the message says what to install
+            raise RuntimeError(str(err)) from err
+    elif args.executor_option:
+        raise ValueError("--executor-option needs --executor processes, local or slurm.")
     result = run_study(
-        cfg, out, progress=not args.no_progress, max_cells=args.max_cells, only_methods=args.only
+        cfg,
+        out,
+        progress=not args.no_progress,
+        max_cells=args.max_cells,
+        only_methods=args.only,
+        executor=executor,
     )
     _print_study(result)
     return 0

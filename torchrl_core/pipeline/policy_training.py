@@ -43,7 +43,6 @@ from torchrl_core.modules import (
 )
 from torchrl_core.pipeline._device import (
     check_device_name,
-    resolve_device,
     rng_states,
     set_rng_states,
     to_cpu,
@@ -55,6 +54,12 @@ from torchrl_core.pipeline._finite import (
     non_finite_loss_message,
 )
 from torchrl_core.pipeline._run_dir import check_resumable, prepare_run_dir
+from torchrl_core.pipeline.distributed import (
+    DistributedContext,
+    TrainingStep,
+    distributed_session,
+    shard_bounds,
+)
 from torchrl_core.pipeline.evaluation import EvaluationResult, evaluate_policy
 from torchrl_core.pipeline.policy_config import PolicyConfig, build_policy, check_positive_int
 from torchrl_core.pipeline.policy_env import make_chunk_actor, make_policy_env
@@ -613,6 +618,11 @@ def train_policy(
 ) -> PolicyTrainingResult:
     """Runs Stage III and writes ``policy.pt``, ``evaluations.json`` and the logs.
 
+    Started by ``torchrun`` (``torchrun --nproc_per_node=N -m torchrl_core.cli train-policy
+    ...``), every process runs this and they train one policy with DDP: ``batch_size`` is the
+    global batch, split across the ranks; only rank 0 writes the run folder and evaluates
+    (:mod:`torchrl_core.pipeline.distributed`, ``docs/scale_out.md``).
+
     Examples:
         >>> cfg = PolicyTrainingConfig(
         ...     data=["data/demos"], out="runs/policy", tasks=["drawer-open"],
@@ -623,12 +633,32 @@ def train_policy(
         >>> result.evaluations[-1]["tasks"]["drawer-open"]  # doctest: +SKIP
         {'successes': 17, 'episodes': 20}
     """
-    device = resolve_device(cfg.device)  # before touching the run folder: fail early
+    # resolves the device (one per rank under torchrun) before touching the run folder
+    with distributed_session(cfg.device) as ctx:
+        return _train_policy(cfg, ctx, resume=resume, overwrite=overwrite, progress=progress)
+
+
+def _train_policy(
+    cfg: PolicyTrainingConfig,
+    ctx: DistributedContext,
+    *,
+    resume: bool,
+    overwrite: bool,
+    progress: bool,
+) -> PolicyTrainingResult:
+    device = ctx.device
     out = Path(cfg.out)
-    checkpoint_path = prepare_run_dir(
-        out, resume=resume, overwrite=overwrite, marker="policy_config.json", what="policy"
-    )
-    atomic_write_text(out / "policy_config.json", json.dumps(cfg.to_dict(), indent=2))
+    if ctx.enabled:
+        shard_bounds(cfg.batch_size, ctx.rank, ctx.world_size)  # an uneven split fails early
+
+    def start_run_dir() -> Path | None:
+        path = prepare_run_dir(
+            out, resume=resume, overwrite=overwrite, marker="policy_config.json", what="policy"
+        )
+        atomic_write_text(out / "policy_config.json", json.dumps(cfg.to_dict(), indent=2))
+        return path
+
+    checkpoint_path = ctx.run_on_main(start_run_dir)  # under DDP: rank 0 only, errors on all
     torch.manual_seed(cfg.seed)
     pcfg: PolicyConfig = cfg.policy  # type: ignore[assignment]
 
@@ -669,6 +699,8 @@ def train_policy(
     policy, loss_module = build_policy(pcfg, normalizer)
     policy.to(device)  # the fitted normalisers are buffers: they move with it
     loss_module.to(device)
+    # one module for the loss (DDP all-reduces its gradients); the module itself when alone
+    train_step = ctx.wrap(TrainingStep(policy, loss_module))
     optimizer = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     from diffusers.optimization import get_cosine_schedule_with_warmup
 
@@ -676,6 +708,7 @@ def train_policy(
     ema = make_ema(policy, power=cfg.ema_power, max_decay=cfg.ema_max_decay) if cfg.ema else None
 
     step, elapsed, evaluations, logger_state = 0, 0.0, [], None
+    ctx.seed_rank(cfg.seed)  # DDP ranks > 0 draw their own noise; rank 0 keeps this stream
     if checkpoint_path is not None:
         # CPU tensors in the file; load_state_dict copies them onto the modules' device, and
         # the optimiser moves its state to its parameters' device
@@ -696,6 +729,12 @@ def train_policy(
         scheduler.load_state_dict(state["scheduler"])
         buffer.load_state_dict(state["buffer"])
         set_rng_states(state, device)
+        if ctx.enabled and ctx.rank > 0:
+            ranks = state.get("rank_rng") or []
+            if len(ranks) == ctx.world_size:
+                set_rng_states(ranks[ctx.rank], device)
+            else:  # another number of processes: their streams cannot be replayed
+                ctx.seed_rank(cfg.seed + state["step"])
         step, elapsed = state["step"], state["seconds"]
         evaluations, logger_state = state["evaluations"], state.get("logger")
         torchrl_logger.info(f"Resuming Stage III from step {step} ({checkpoint_path})")
@@ -706,7 +745,7 @@ def train_policy(
             experiment_name="stage3",
             state_dict=logger_state,
         )
-        if cfg.logger
+        if cfg.logger and ctx.is_main
         else None
     )
 
@@ -714,6 +753,9 @@ def train_policy(
         return ema.module if ema is not None else policy
 
     def save_checkpoint() -> None:
+        rank_rng = ctx.gather(rng_states(device)) if ctx.enabled else None  # every rank's
+        if not ctx.is_main:
+            return
         atomic_torch_save(
             {
                 "format": _CHECKPOINT_FORMAT,
@@ -726,6 +768,7 @@ def train_policy(
                 "scheduler": scheduler.state_dict(),
                 "buffer": buffer.state_dict(),
                 **rng_states(device),
+                "rank_rng": rank_rng,
                 "evaluations": evaluations,
                 "logger": logger.state_dict()
                 if logger is not None and hasattr(logger, "state_dict")
@@ -736,6 +779,8 @@ def train_policy(
         )
 
     def run_evaluation(epoch: int) -> None:
+        if not ctx.is_main:  # under DDP rank 0 evaluates; the others wait at the next step
+            return
         per_task = _evaluate_tasks(
             eval_policy(), cfg, tasks, encoder, encoder_obs_key, table, device
         )
@@ -762,20 +807,25 @@ def train_policy(
         initial=step,
         desc=f"Stage III ({pcfg.backbone}+{pcfg.goal})",
         unit="step",
-        disable=not progress,
+        disable=not progress or not ctx.is_main,
     )
     start = time.perf_counter() - elapsed
     loss_keys = None
     skipped = skipped_in_a_row = 0
-    while step < total_steps and (budget is None or elapsed < budget):
+    while step < total_steps and (budget is None or ctx.all_true(elapsed < budget)):
         policy.train()
-        batch = buffer.sample()
+        batch = buffer.sample()  # the global batch: under DDP, the same on every rank
+        shard = ctx.shard(batch)  # this rank's slice (the batch itself for one process)
+        weight = ctx.loss_weight(loss_module, batch, shard)
+        batch = shard
         if device.type != "cpu":
             batch = batch.to(device, non_blocking=True)  # host to device: safe without a sync
-        metrics = loss_module(policy.loss_inputs(batch))
+        metrics = train_step(batch)
         loss_keys = loss_keys or [k for k in metrics.keys() if k.startswith("loss_")]
         total = sum(metrics[k] for k in loss_keys)
-        finite = bool(torch.isfinite(total))
+        if ctx.enabled:
+            total = total * weight  # DDP's average over the ranks is the global batch's loss
+        finite = ctx.all_true(torch.isfinite(total))  # under DDP: every rank decides alike
         if not finite:
             # never update on it: a NaN step would silently corrupt the weights and the EMA
             message = non_finite_loss_message("Stage III", step + 1, metrics, loss_keys, batch)
@@ -796,7 +846,7 @@ def train_policy(
         elapsed = time.perf_counter() - start
         bar.update(1)
         if step % cfg.log_every == 0 or step == 1:
-            loss_value = float(total.detach())
+            loss_value = ctx.mean(total.detach())  # the global batch's loss under DDP
             bar.set_postfix(loss=f"{loss_value:.4f}")
             if logger is not None:
                 logger.log_scalar("train/loss", loss_value, step=step)
@@ -808,27 +858,35 @@ def train_policy(
             if epoch % cfg.checkpoint_every == 0:
                 save_checkpoint()
     bar.close()
+    ctx.check_replicas(policy, "policy")  # under DDP: bitwise equal on every rank, or raise
+    if ema is not None:
+        ctx.check_replicas(ema, "EMA")
     epoch = step // steps_per_epoch
     if cfg.eval_every and (not evaluations or evaluations[-1]["step"] != step):
         run_evaluation(epoch)
     save_checkpoint()
-    atomic_write_text(out / "evaluations.json", json.dumps(evaluations, indent=2))
+    evaluations = ctx.broadcast(evaluations)  # rank 0's, on every rank
     policy_path = out / "policy.pt"
-    _save_policy_file(
-        policy_path,
-        eval_policy(),
-        cfg,
-        tasks,
-        encoder if pcfg.needs_z_t else None,
-        enc_cfg if pcfg.needs_z_t else None,
-        table,
-        {
-            "steps": step,
-            "epochs": epoch,
-            "train_seconds": round(elapsed, 1),
-            "evaluations": evaluations,
-        },
-    )
+
+    def write_outputs() -> None:
+        atomic_write_text(out / "evaluations.json", json.dumps(evaluations, indent=2))
+        _save_policy_file(
+            policy_path,
+            eval_policy(),
+            cfg,
+            tasks,
+            encoder if pcfg.needs_z_t else None,
+            enc_cfg if pcfg.needs_z_t else None,
+            table,
+            {
+                "steps": step,
+                "epochs": epoch,
+                "train_seconds": round(elapsed, 1),
+                "evaluations": evaluations,
+            },
+        )
+
+    ctx.run_on_main(write_outputs)  # under DDP: every rank returns once policy.pt is written
     its = step / max(elapsed, 1e-9)
     torchrl_logger.info(
         f"Stage III: {step} steps in {elapsed:.0f} s ({its:.1f} it/s) -> {policy_path}"

@@ -18,6 +18,7 @@ and banks are kept. Methods are ``<backbone>`` or ``<backbone>+<goal>`` (``dp3``
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -489,6 +490,22 @@ class _Runner:
                 return runner.cell_fingerprint(other)
         return None
 
+    def shared_artefacts(
+        self, cell: StudyCell
+    ) -> tuple[Path, Path | None, Path | None, dict[str, float]]:
+        """The demos, encoder and prototype bank ``cell`` reads (built when missing), and the
+        seconds each took."""
+        timings: dict[str, float] = {}
+        _, goal = parse_method(cell.method)
+        demos, timings["demos"] = self.demos(cell.setting)
+        encoder = prototypes = None
+        needs = PolicyConfig(goal=goal)
+        if needs.needs_z_t or needs.goal_source == "prototype":
+            encoder, timings["stage1"] = self.encoder(cell.setting, cell.seed, demos)
+            if needs.goal_source == "prototype":
+                prototypes, timings["stage2"] = self.prototypes(cell.setting, encoder, demos)
+        return demos, encoder, prototypes, timings
+
     def run_cell(self, cell: StudyCell) -> list[CellResult]:
         from torchrl_core.modules import load_outcome_encoder
         from torchrl_core.pipeline.policy_training import (
@@ -502,15 +519,8 @@ class _Runner:
         fingerprint = self.cell_fingerprint(cell)
         if result_file.is_file():
             return self._finished_cell(cell, result_file, fingerprint)
-        timings: dict[str, float] = {}
         backbone, goal = parse_method(cell.method)
-        demos, timings["demos"] = self.demos(cell.setting)
-        encoder = prototypes = None
-        needs = PolicyConfig(goal=goal)
-        if needs.needs_z_t or needs.goal_source == "prototype":
-            encoder, timings["stage1"] = self.encoder(cell.setting, cell.seed, demos)
-            if needs.goal_source == "prototype":
-                prototypes, timings["stage2"] = self.prototypes(cell.setting, encoder, demos)
+        demos, encoder, prototypes, timings = self.shared_artefacts(cell)
         s3 = {**self.cfg.stage3, **cell.setting.stage3}
         policy_kw = {"obs": self.cfg.obs, **s3.pop("policy", {})}
         policy_kw.setdefault("num_points", 128 if self.cfg.obs == "point_cloud" else 512)
@@ -586,6 +596,7 @@ def run_study(
     progress: bool = True,
     max_cells: int | None = None,
     only_methods: list[str] | None = None,
+    executor: Any | None = None,
 ) -> dict[str, Any]:
     """Runs (or resumes) every cell of ``cfg`` under ``out`` and writes the report.
 
@@ -602,6 +613,15 @@ def run_study(
         max_cells: stop after this many cells (the finished ones count); ``None``: all.
         only_methods: run only the cells of these methods (the report covers the cells run or
             already finished among them); the config, hence resuming, is unaffected.
+        executor: ``None`` (default): the cells run one after the other in this process.
+            Otherwise an object with ``submit(fn, *args)`` returning a job with ``result()``
+            (a :mod:`concurrent.futures` executor, a submitit executor for Slurm:
+            :func:`~torchrl_core.pipeline.distributed.make_study_executor`): the shared
+            demos, encoders and prototype banks are built here first, then every unfinished
+            cell is submitted as one job (submitit: one job array), and the results are read
+            from the cells' ``result.json``. ``out`` must be on a file system the jobs share.
+            A failed cell raises :class:`RuntimeError` once every job has ended, naming each
+            failure; the finished cells are kept and a rerun submits only the others.
 
     Returns:
         ``{"cells": [CellResult...], "report": {name: path}, "seconds": {...}, "done": n,
@@ -638,6 +658,8 @@ def run_study(
     results: list[CellResult] = []
     seconds: dict[str, float] = {}
     start = time.perf_counter()
+    if executor is not None:  # the cells run as jobs; the loop below reads their results
+        _run_cells_as_jobs(runner, todo, executor, seconds)
     bar = tqdm(total=len(todo), desc=f"study {cfg.name}", unit="cell", disable=not progress)
     for cell in todo:
         bar.set_postfix_str(cell.folder)
@@ -664,6 +686,45 @@ def run_study(
         "done": len(todo),
         "total": len(cells),
     }
+
+
+def _run_cell_job(cfg: StudyConfig, out: str, folder: str) -> str:
+    """One cell, in a job (an executor's process or a cluster node): writes its result.json."""
+    cell = next(c for c in study_cells(cfg) if c.folder == folder)
+    _Runner(cfg, Path(out), progress=False).run_cell(cell)
+    return folder
+
+
+def _run_cells_as_jobs(
+    runner: _Runner, cells: list[StudyCell], executor: Any, seconds: dict[str, float]
+) -> None:
+    """Runs the unfinished ``cells`` as jobs of ``executor`` (see :func:`run_study`)."""
+    todo = [c for c in cells if not (runner.out / "cells" / c.folder / "result.json").is_file()]
+    if not todo:
+        return
+    # demos, encoders and banks are shared: built once, here, before any job reads them
+    for cell in todo:
+        for stage, s in runner.shared_artefacts(cell)[3].items():
+            seconds[stage] = seconds.get(stage, 0.0) + s
+    batch = getattr(executor, "batch", None)  # submitit: the jobs go as one job array
+    with batch() if callable(batch) else contextlib.nullcontext():
+        jobs = [
+            executor.submit(_run_cell_job, runner.cfg, str(runner.out), cell.folder)
+            for cell in todo
+        ]
+    torchrl_logger.info(f"study {runner.cfg.name}: {len(jobs)} cells submitted")
+    failed = []
+    for cell, job in zip(todo, jobs, strict=True):
+        try:
+            job.result()
+            torchrl_logger.info(f"study {runner.cfg.name}: cell {cell.folder} done")
+        except Exception as err:  # every job is waited for; the failures are reported together
+            failed.append(f"{cell.folder}: {type(err).__name__}: {err}")
+    if failed:
+        raise RuntimeError(
+            f"{len(failed)} of {len(todo)} cells failed (the finished ones are kept; a rerun "
+            "submits only the others): " + "; ".join(failed)
+        )
 
 
 def _study_files(cfg: StudyConfig, out: Path) -> tuple[Path, Path]:

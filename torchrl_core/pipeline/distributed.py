@@ -1,0 +1,542 @@
+"""Scaling past one process: DDP training under ``torchrun``, and study cells as cluster jobs.
+
+Training on several processes (:class:`DistributedContext`)
+    ``torchrun`` starts one process per rank and gives each the environment variables ``RANK``,
+    ``WORLD_SIZE``, ``LOCAL_RANK``, ``MASTER_ADDR`` and ``MASTER_PORT``. :func:`init_distributed`
+    reads them and joins the process group: backend ``gloo`` for ``device="cpu"``, ``nccl`` for
+    CUDA (each rank on ``cuda:LOCAL_RANK``). Without those variables it returns a
+    single-process context, and every helper below is then the identity: a run that is not
+    launched by ``torchrun`` does exactly what it did before.
+
+    The maths of one DDP step, as :func:`~torchrl_core.pipeline.policy_training.train_policy`
+    does it:
+
+    * every rank draws the same *global* batch (``batch_size`` windows, the sampler seeded alike
+      on every rank) and keeps its contiguous slice (:meth:`DistributedContext.shard`), so the
+      global batch, hence the epoch and the learning-rate schedule, do not depend on the number
+      of processes; ``batch_size`` must be a multiple of ``WORLD_SIZE``;
+    * each rank computes the loss of its slice with its own random stream (rank 0 keeps the
+      single-process stream, rank ``r > 0`` is reseeded with :func:`rank_seed`), scaled by
+      :meth:`DistributedContext.loss_weight` so that the average DDP takes over the ranks is the
+      global batch's loss (the DP3 loss is a mean over the valid, unpadded steps, and the ranks'
+      slices hold different numbers of them);
+    * :class:`~torch.nn.parallel.DistributedDataParallel` all-reduces the gradients; every rank
+      then takes the same AdamW step and the same EMA update, so the replicas stay bitwise equal
+      (checked at the end of training, :meth:`DistributedContext.check_replicas`) and no
+      weights are ever broadcast after the start;
+    * only rank 0 writes the run folder (logs, checkpoints, ``policy.pt``) and runs the periodic
+      evaluations; the other ranks wait for it.
+
+    MeanFlow's ``torch.func.jvp`` runs inside the wrapped module (:class:`TrainingStep`, the
+    policy's condition + the backbone loss), on the plain inner network: DDP only sees the
+    module's forward and backward, so the JVP needs no special handling (tested on CPU/gloo).
+
+Study cells as jobs (:func:`make_study_executor`)
+    :func:`~torchrl_core.pipeline.run_study` takes ``executor=``: any object with
+    ``submit(fn, *args)`` returning a job with ``result()`` (a :mod:`concurrent.futures`
+    executor, a `submitit <https://github.com/facebookincubator/submitit>`_ executor for Slurm).
+    :func:`make_study_executor` builds the usual ones by name. submitit is an optional extra
+    (``pip install "torchrl-core[cluster]"``), imported only when asked for.
+
+See ``docs/scale_out.md`` for the command lines, what is tested, and the caveats.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import datetime
+import hashlib
+import inspect
+import multiprocessing
+import os
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl import torchrl_logger
+
+from torchrl_core.pipeline._device import check_device_name, resolve_device
+
+__all__ = [
+    "DEFAULT_TIMEOUT_MINUTES",
+    "EXECUTOR_KINDS",
+    "TORCHRUN_ENV_VARS",
+    "DistributedContext",
+    "TrainingStep",
+    "distributed_session",
+    "init_distributed",
+    "launched_by_torchrun",
+    "make_study_executor",
+    "rank_seed",
+    "shard_bounds",
+]
+
+#: the variables ``torchrun`` (``torch.distributed.run``) sets in every process it starts.
+TORCHRUN_ENV_VARS = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
+#: how long a rank waits in a collective (e.g. while rank 0 runs a periodic evaluation).
+DEFAULT_TIMEOUT_MINUTES = 120.0
+#: the names :func:`make_study_executor` accepts.
+EXECUTOR_KINDS = ("processes", "local", "debug", "slurm")
+
+
+def launched_by_torchrun(environ: Mapping[str, str] | None = None) -> bool:
+    """Whether this process was started by ``torchrun`` (its rendezvous variables are set).
+
+    Examples:
+        >>> launched_by_torchrun({})
+        False
+        >>> launched_by_torchrun({"RANK": "0", "WORLD_SIZE": "2", "LOCAL_RANK": "0",
+        ...                       "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": "29500"})
+        True
+    """
+    env = os.environ if environ is None else environ
+    return all(k in env for k in ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT"))
+
+
+def shard_bounds(batch_size: int, rank: int, world_size: int) -> tuple[int, int]:
+    """The rows ``[start, stop)`` of a global batch that ``rank`` trains on.
+
+    Raises:
+        ValueError: ``batch_size`` is not a multiple of ``world_size`` (equal slices keep the
+            ranks' steps equally long and the averaged loss the global batch's).
+
+    Examples:
+        >>> shard_bounds(8, 0, 2), shard_bounds(8, 1, 2)
+        ((0, 4), (4, 8))
+        >>> shard_bounds(10, 0, 4)
+        Traceback (most recent call last):
+        ...
+        ValueError: batch_size 10 is not a multiple of the 4 processes (WORLD_SIZE): each rank trains on an equal slice of the global batch; use e.g. batch_size=8 or 12.
+    """
+    if world_size < 1 or not 0 <= rank < world_size:
+        raise ValueError(f"rank {rank} is not in [0, world_size={world_size}).")
+    if batch_size % world_size:
+        lower = batch_size - batch_size % world_size
+        raise ValueError(
+            f"batch_size {batch_size} is not a multiple of the {world_size} processes "
+            "(WORLD_SIZE): each rank trains on an equal slice of the global batch; use e.g. "
+            f"batch_size={lower or world_size} or {lower + world_size}."
+        )
+    n = batch_size // world_size
+    return rank * n, (rank + 1) * n
+
+
+def rank_seed(seed: int, rank: int) -> int:
+    """The seed of rank ``rank``'s random stream (noise and diffusion / flow times).
+
+    Rank 0 keeps the single-process stream (``seed`` itself), so a one-process ``torchrun`` run
+    draws what a plain run draws; the others get distinct, reproducible seeds.
+
+    Examples:
+        >>> rank_seed(3, 0)
+        3
+        >>> rank_seed(3, 1) == rank_seed(3, 1) != rank_seed(3, 2)
+        True
+    """
+    if rank == 0:
+        return int(seed)
+    digest = hashlib.sha256(f"torchrl_core.rank_seed:{int(seed)}:{int(rank)}".encode()).digest()
+    return int.from_bytes(digest[:8], "little") & ((1 << 63) - 1)
+
+
+def _digests(module: nn.Module) -> list[tuple[str, str]]:
+    out = []
+    for name, tensor in module.state_dict().items():
+        data = tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8)
+        out.append((name, hashlib.sha256(data.numpy().tobytes()).hexdigest()))
+    return out
+
+
+@dataclass(frozen=True)
+class DistributedContext:
+    """Who this process is in a DDP run, and the few collectives the training loops need.
+
+    ``DistributedContext()`` (what :func:`init_distributed` returns outside ``torchrun``) is a
+    single process: :meth:`shard` returns the batch, :meth:`wrap` the module, the collectives
+    return their input, and nothing is communicated.
+
+    Attributes:
+        rank, world_size, local_rank: this process's place (``RANK``, ``WORLD_SIZE``,
+            ``LOCAL_RANK``).
+        device: where this rank trains (``cuda:LOCAL_RANK`` on GPUs).
+        backend: ``"gloo"`` or ``"nccl"``; ``None`` for a single process.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> ctx = DistributedContext()
+        >>> ctx.enabled, ctx.is_main, ctx.world_size
+        (False, True, 1)
+        >>> batch = TensorDict({"x": torch.arange(4)}, batch_size=[4])
+        >>> ctx.shard(batch)["x"].tolist(), ctx.all_true(True), ctx.broadcast({"a": 1})
+        ([0, 1, 2, 3], True, {'a': 1})
+    """
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+    backend: str | None = None
+
+    @property
+    def enabled(self) -> bool:
+        """True in a process group (even one of size 1), false for a plain process."""
+        return self.backend is not None
+
+    @property
+    def is_main(self) -> bool:
+        """Rank 0: the one that writes files, logs and evaluates."""
+        return self.rank == 0
+
+    # ----------------------------------------------------------------- batches and losses
+    def shard(self, batch: TensorDictBase) -> TensorDictBase:
+        """This rank's contiguous slice of a global batch (see :func:`shard_bounds`)."""
+        if not self.enabled:
+            return batch
+        start, stop = shard_bounds(batch.shape[0], self.rank, self.world_size)
+        return batch[start:stop]
+
+    def loss_weight(
+        self, loss_module: nn.Module, batch: TensorDictBase, shard: TensorDictBase
+    ) -> float:
+        """The factor that makes DDP's average of the ranks' losses the global batch's loss.
+
+        DDP averages the gradients over the ranks. A loss that is a mean over rows (MeanFlow)
+        needs no correction with equal slices (the factor is 1); the DP3 loss is a mean over the
+        valid (unpadded) steps, which the slices hold in different numbers, so rank ``r``
+        weighs its mean by ``world_size * valid_r / valid_total``.
+        """
+        if not self.enabled:
+            return 1.0
+        from torchrl_core.objectives import DiffusionChunkLoss
+
+        pad_key = "action_is_pad"
+        if (
+            isinstance(loss_module, DiffusionChunkLoss)
+            and loss_module.reduction == "mean"
+            and pad_key in batch.keys()
+        ):
+            local = int((~shard.get(pad_key)).sum())
+            total = int((~batch.get(pad_key)).sum())
+            return self.world_size * local / max(total, 1)
+        return self.world_size * shard.shape[0] / batch.shape[0]
+
+    def wrap(self, module: nn.Module, **ddp_kwargs: Any) -> nn.Module:
+        """``module`` in :class:`~torch.nn.parallel.DistributedDataParallel` (or as it is).
+
+        The parameters and buffers of rank 0 are broadcast once, when wrapping; buffers are not
+        re-synchronised at every forward (the policies' buffers are the fitted normalisers,
+        constant during training).
+        """
+        if not self.enabled:
+            return module
+        kwargs: dict[str, Any] = {}
+        if self.device.type == "cuda":
+            kwargs["device_ids"] = [self.device.index]
+        params = inspect.signature(nn.parallel.DistributedDataParallel.__init__).parameters
+        kwargs[
+            "forward_sync_buffers" if "forward_sync_buffers" in params else "broadcast_buffers"
+        ] = False
+        return nn.parallel.DistributedDataParallel(module, **(kwargs | ddp_kwargs))
+
+    # ----------------------------------------------------------------- collectives
+    def barrier(self) -> None:
+        """Waits for every rank."""
+        if self.enabled:
+            torch.distributed.barrier()
+
+    def all_true(self, flag: bool | torch.Tensor) -> bool:
+        """Whether ``flag`` holds on every rank (e.g. "the loss is finite")."""
+        if not self.enabled:
+            return bool(flag)
+        value = torch.tensor(int(bool(flag)), device=self.device)
+        torch.distributed.all_reduce(value, op=torch.distributed.ReduceOp.MIN)
+        return bool(value.item())
+
+    def mean(self, value: torch.Tensor | float) -> float:
+        """The average of ``value`` over the ranks (e.g. the global batch's loss, to log)."""
+        if not self.enabled:
+            return float(value)
+        t = torch.as_tensor(value, dtype=torch.float64).detach().to(self.device).reshape(1)
+        torch.distributed.all_reduce(t)
+        return float(t.item()) / self.world_size
+
+    def broadcast(self, obj: Any) -> Any:
+        """Rank 0's ``obj`` on every rank (any picklable object)."""
+        if not self.enabled:
+            return obj
+        box = [obj]
+        torch.distributed.broadcast_object_list(box, src=0)
+        return box[0]
+
+    def gather(self, obj: Any) -> list[Any]:
+        """Every rank's ``obj``, in rank order, on every rank."""
+        if not self.enabled:
+            return [obj]
+        out: list[Any] = [None] * self.world_size
+        torch.distributed.all_gather_object(out, obj)
+        return out
+
+    def run_on_main(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+        """Runs ``fn`` on rank 0 only and returns its result on every rank.
+
+        An exception raised by ``fn`` is raised on every rank (the others would otherwise wait
+        for rank 0 until the timeout).
+        """
+        if not self.enabled:
+            return fn(*args, **kwargs)
+        result: Any = None
+        error: BaseException | None = None
+        if self.is_main:
+            try:
+                result = fn(*args, **kwargs)
+            except Exception as err:  # re-raised below, on every rank
+                error = err
+        result, error = self.broadcast((result, error))
+        if error is not None:
+            raise error
+        return result
+
+    def check_replicas(self, module: nn.Module, what: str = "model") -> None:
+        """Raises :class:`RuntimeError` unless ``module`` is bitwise the same on every rank.
+
+        Compares a SHA-256 of every entry of the state dict (one small all-gather).
+        """
+        if not self.enabled or self.world_size == 1:
+            return
+        digests = self.gather(_digests(module))
+        for r, other in enumerate(digests[1:], start=1):
+            if other != digests[0]:
+                names = [a[0] for a, b in zip(digests[0], other, strict=False) if a != b]
+                raise RuntimeError(
+                    f"the {what} replicas diverged: rank {r} differs from rank 0 in "
+                    f"{names[:5] or 'its entries'}; the ranks must run identical code and data."
+                )
+
+    def seed_rank(self, seed: int) -> None:
+        """Gives ranks ``r > 0`` their own random stream (:func:`rank_seed`); rank 0 keeps its."""
+        if self.enabled and self.rank > 0:
+            torch.manual_seed(rank_seed(seed, self.rank))
+
+
+def init_distributed(
+    device: Any = "cpu", *, timeout_minutes: float = DEFAULT_TIMEOUT_MINUTES
+) -> DistributedContext:
+    """Joins the ``torchrun`` process group, or describes a single process.
+
+    Three cases: a process group already initialised (by the caller) is used as it is; a
+    process started by ``torchrun`` joins one (``gloo`` for the CPU, ``nccl`` for CUDA, each rank
+    on ``cuda:LOCAL_RANK``); any other process gets ``DistributedContext(device=...)``.
+
+    Args:
+        device: ``"cpu"`` or ``"cuda"`` (``"cuda:N"`` only when ``N`` is ``LOCAL_RANK``).
+        timeout_minutes: how long a rank waits in a collective before failing.
+
+    Raises:
+        ValueError: a malformed ``torchrun`` variable, ``device="mps"`` under ``torchrun``, or a
+            CUDA index that is not the rank's ``LOCAL_RANK``.
+        RuntimeError: CUDA asked for but missing, or fewer GPUs than local ranks.
+
+    Examples:
+        Outside ``torchrun``:
+
+        >>> init_distributed("cpu")
+        DistributedContext(rank=0, world_size=1, local_rank=0, device=device(type='cpu'), backend=None)
+    """
+    name = check_device_name(device)
+    dist = torch.distributed
+    initialized = dist.is_available() and dist.is_initialized()
+    if not initialized and not launched_by_torchrun():
+        return DistributedContext(device=resolve_device(name))
+    if not dist.is_available():
+        raise RuntimeError("this torch build has no torch.distributed: it cannot run DDP.")
+    if initialized:
+        rank, world = dist.get_rank(), dist.get_world_size()
+        local_rank = int(os.environ.get("LOCAL_RANK", rank))
+    else:
+        try:
+            rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
+            local_rank = int(os.environ.get("LOCAL_RANK", rank))
+        except ValueError as err:
+            raise ValueError(
+                "torchrun's RANK, WORLD_SIZE and LOCAL_RANK must be integers, got "
+                + ", ".join(f"{k}={os.environ.get(k)!r}" for k in TORCHRUN_ENV_VARS[:3])
+            ) from err
+        if not 0 <= rank < world:
+            raise ValueError(f"RANK={rank} is not in [0, WORLD_SIZE={world}).")
+    kind = torch.device(name)
+    if kind.type == "mps":
+        raise ValueError(
+            "DDP does not run on Apple's MPS: under torchrun use device='cpu' (gloo) or "
+            "device='cuda' (nccl)."
+        )
+    if kind.type == "cuda":
+        if not torch.cuda.is_available():
+            resolve_device(name)  # raises its clear "no CUDA" error
+        count = torch.cuda.device_count()
+        if local_rank >= count:
+            raise RuntimeError(
+                f"LOCAL_RANK={local_rank} but this machine has {count} CUDA device(s): start at "
+                f"most {count} processes per node (torchrun --nproc_per_node={count})."
+            )
+        if kind.index is not None and kind.index != local_rank and world > 1:
+            raise ValueError(
+                f"device={name!r}: under torchrun every rank uses cuda:LOCAL_RANK (here "
+                f"cuda:{local_rank}); pass device='cuda' and choose GPUs with "
+                "CUDA_VISIBLE_DEVICES."
+            )
+        torch.cuda.set_device(local_rank)
+        resolved = torch.device("cuda", local_rank)
+        backend = "nccl"
+    else:
+        resolved = torch.device("cpu")
+        backend = "gloo"
+    if initialized:
+        backend = str(dist.get_backend())
+        if resolved.type == "cpu" and backend == "nccl":
+            raise ValueError(
+                "the process group uses nccl, which cannot reduce CPU tensors: train with "
+                "device='cuda', or initialise the group with backend 'gloo'."
+            )
+    else:
+        dist.init_process_group(
+            backend=backend, timeout=datetime.timedelta(minutes=float(timeout_minutes))
+        )
+        torchrl_logger.info(
+            f"DDP: rank {rank}/{world} (local {local_rank}) on {resolved}, backend {backend}"
+        )
+    return DistributedContext(
+        rank=rank, world_size=world, local_rank=local_rank, device=resolved, backend=backend
+    )
+
+
+@contextmanager
+def distributed_session(
+    device: Any = "cpu", *, timeout_minutes: float = DEFAULT_TIMEOUT_MINUTES
+) -> Iterator[DistributedContext]:
+    """:func:`init_distributed` for a ``with`` block; leaves the process group it created.
+
+    A process group that existed before is left as it is.
+
+    Examples:
+        >>> with distributed_session("cpu") as ctx:
+        ...     ctx.enabled
+        False
+    """
+    dist = torch.distributed
+    owned = launched_by_torchrun() and not (dist.is_available() and dist.is_initialized())
+    ctx = init_distributed(device, timeout_minutes=timeout_minutes)
+    try:
+        yield ctx
+    finally:
+        if owned and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+class TrainingStep(nn.Module):
+    """A Stage-III policy's loss as one module: ``batch -> loss_module(policy.loss_inputs(batch))``.
+
+    DDP synchronises the gradients of the module it wraps, in the backward of what that
+    module's forward returned; wrapping this (rather than the policy alone) puts both the
+    observation / goal encoders and the denoiser (shared by the policy and its loss) under
+    DDP, and keeps MeanFlow's ``torch.func.jvp`` inside the forward, on the plain network.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from torchrl_core.modules import ObsActionNormalizer
+        >>> from torchrl_core.pipeline import PolicyConfig, build_policy
+        >>> frames = TensorDict({"action": torch.rand(32, 4), "state": torch.randn(32, 18)}, [32])
+        >>> cfg = PolicyConfig(backbone="dp3", obs="state", horizon=8, n_action_steps=4,
+        ...                    overrides={"down_dims": (16, 32)})
+        >>> policy, loss = build_policy(cfg, ObsActionNormalizer().fit(frames, ["action", "state"]))
+        >>> batch = TensorDict({("observation", "state"): torch.randn(4, 2, 18),
+        ...                     "action_chunk": torch.rand(4, 8, 4) * 2 - 1}, [4])
+        >>> metrics = DistributedContext().wrap(TrainingStep(policy, loss))(batch)
+        >>> list(metrics.keys())
+        ['loss_diffusion']
+    """
+
+    def __init__(self, policy: nn.Module, loss_module: nn.Module) -> None:
+        super().__init__()
+        self.policy = policy
+        self.loss_module = loss_module
+
+    def forward(self, batch: TensorDictBase) -> TensorDictBase:
+        return self.loss_module(self.policy.loss_inputs(batch))
+
+
+# ----------------------------------------------------------------------------- study executors
+
+
+def make_study_executor(kind: str, folder: str | Path | None = None, **parameters: Any) -> Any:
+    """An executor for :func:`~torchrl_core.pipeline.run_study` (``executor=``), by name.
+
+    Args:
+        kind: ``"processes"``: a :class:`concurrent.futures.ProcessPoolExecutor` on this machine
+            (``max_workers`` cells at a time, default 1; spawned processes); ``"slurm"``:
+            submitit's Slurm executor, one job per cell, submitted as one job array;
+            ``"local"``: submitit's local executor (each cell a subprocess with its own logs,
+            all started at once: a dry run of the Slurm path); ``"debug"``: submitit's
+            in-process debug executor.
+        folder: where submitit keeps its job files and logs (required for the submitit kinds).
+        parameters: submitit's ``update_parameters`` (e.g. ``timeout_min``, ``gpus_per_node``,
+            ``cpus_per_task``, ``mem_gb``, ``slurm_partition``, ``slurm_array_parallelism``);
+            ``timeout_min`` defaults to 720 (submitit's own default, a few minutes, would cut
+            a cell short). For ``"processes"``: ``max_workers`` only.
+
+    Raises:
+        ValueError: an unknown ``kind`` or parameter, or no ``folder`` for submitit.
+        ImportError: submitit is not installed (``pip install "torchrl-core[cluster]"``).
+        RuntimeError: ``"slurm"`` on a machine without Slurm's ``srun``.
+
+    Examples:
+        >>> ex = make_study_executor("processes", max_workers=2)
+        >>> type(ex).__name__
+        'ProcessPoolExecutor'
+        >>> ex.shutdown()
+        >>> make_study_executor("cloud")
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown executor 'cloud'; accepted values: 'processes', 'local', 'debug', 'slurm'.
+    """
+    if kind not in EXECUTOR_KINDS:
+        raise ValueError(
+            f"unknown executor {kind!r}; accepted values: "
+            + ", ".join(repr(k) for k in EXECUTOR_KINDS)
+            + "."
+        )
+    if kind == "processes":
+        extra = set(parameters) - {"max_workers"}
+        if extra:
+            raise ValueError(f"executor 'processes' takes only max_workers, not {sorted(extra)}.")
+        # spawned, not forked: a forked torch process with running threads can deadlock
+        return concurrent.futures.ProcessPoolExecutor(
+            max_workers=int(parameters.get("max_workers", 1)),
+            mp_context=multiprocessing.get_context("spawn"),
+        )
+    try:
+        import submitit
+    except ImportError as err:
+        raise ImportError(
+            f"executor {kind!r} needs submitit, which is not installed: "
+            'pip install "torchrl-core[cluster]" (or pip install submitit).'
+        ) from err
+    if folder is None:
+        raise ValueError(f"executor {kind!r} needs a folder for submitit's job files and logs.")
+    try:
+        executor = submitit.AutoExecutor(folder=str(folder), cluster=kind)
+    except RuntimeError as err:  # submitit's Slurm executor looks for srun at once
+        raise RuntimeError(
+            f"executor {kind!r}: no Slurm here ({err}); submit from a Slurm login node, or use "
+            "executor 'local' to try the same jobs on this machine."
+        ) from err
+    parameters = {"timeout_min": 720, "name": "torchrl-core-cell", **parameters}
+    try:
+        executor.update_parameters(**parameters)
+    except (NameError, AssertionError, ValueError) as err:
+        raise ValueError(f"bad parameters for submitit's {kind!r} executor: {err}") from err
+    return executor
