@@ -539,7 +539,23 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tasks", nargs="+", default=None, help="tasks (default: the policy's)")
     p.add_argument("--episodes", type=int, default=100, help="episodes per task")
     p.add_argument("--envs", type=int, default=4, help="envs stepped together")
-    p.add_argument("--parallel", action="store_true", help="one process per env")
+    p.add_argument("--parallel", action="store_true", help="same as --backend parallel")
+    p.add_argument(
+        "--backend",
+        choices=["serial", "parallel", "ray"],
+        default="serial",
+        help="where the envs run (same results): this process, one process per env (TorchRL "
+        "ParallelEnv), or --workers Ray actors (needs `pip install ray`)",
+    )
+    p.add_argument(
+        "--workers", type=int, default=None, help="worker processes (ray: actors; default 1)"
+    )
+    p.add_argument(
+        "--max-retries",
+        type=int,
+        default=2,
+        help="re-runs of a round whose env crashed, before its episodes count as failed",
+    )
     p.add_argument("--max-steps", type=int, default=300, help="episode limit")
     p.add_argument("--seed", type=int, default=0, help="seed of the policy's sampling noise")
     _add_device(p, "cpu", "the policy; the envs step on the CPU")
@@ -566,7 +582,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             num_envs=args.envs,
             max_steps=args.max_steps,
             noise_seed=args.seed,
-            parallel=args.parallel,
+            backend="parallel" if args.parallel else args.backend,
+            workers=args.workers,
+            max_retries=args.max_retries,
             progress=not args.no_progress,
         )
         lo, hi = wilson_interval(res.successes, res.episodes)
@@ -574,6 +592,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         print(
             f"{task:<28} {res.successes:>4}/{res.episodes:<4} {res.success_rate:6.1%}  "
             f"[{lo:.1%}, {hi:.1%}]  {res.episodes_per_second:.2f} episodes/s"
+            + (
+                f"  ({len(res.faults)} env faults, {len(res.errors)} episodes failed on them)"
+                if res.faults
+                else ""
+            )
         )
     if args.json:
         from torchrl_core._io import atomic_write_text

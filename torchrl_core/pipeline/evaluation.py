@@ -4,24 +4,59 @@ An episode succeeds when any of its steps succeeds (Meta-World's ``info["success
 the env). Episodes run in rounds of ``num_envs``: ``env.rollout(..., break_when_all_done=True)``
 steps every env until all are done, freezing those that finished (TorchRL partial steps), so an
 env never starts a second episode inside a round and every episode counts once.
+
+**Rounds are the unit of work, of reproducibility and of retries.** Round ``r`` is episodes
+``r * num_envs .. r * num_envs + num_envs - 1``: env ``j`` of the batched env plays the ``r + 1``-th
+episode of its own seeded sequence (its initial state depends on ``(env seed, r)`` only) and the
+actor's noise is seeded ``seed * 100_003 + r``. A round's result is therefore a function of ``r``,
+whoever runs it, which gives two properties:
+
+- **Faults.** An env (or a :class:`~torchrl.envs.ParallelEnv` worker process) that raises or dies
+  during a round is restarted with TorchRL's own machinery (``close()`` + ``start()`` of the
+  batched env, which rebuilds its envs from their constructors), replayed to round ``r`` (``r``
+  resets, which draw the same initial states again) and the round is re-run, with identical
+  results, up to ``max_retries`` times. A round that still fails is recorded: its episodes count
+  as unsuccessful, stay in the denominator, and are listed in :attr:`EvaluationResult.errors` with
+  the reason. Every fault caught is listed in :attr:`EvaluationResult.faults` and logged. Errors
+  raised by the actor itself (a bug, an out-of-memory) are not env faults: they propagate.
+- **Backends.** ``"serial"`` (a :class:`~torchrl.envs.SerialEnv`: every env in this process),
+  ``"parallel"`` (a :class:`~torchrl.envs.ParallelEnv`: one worker process per env, the policy
+  batched here) and ``"ray"`` (:func:`evaluate_policy_ray`: rounds spread over Ray actors, each
+  with its own envs and copy of the policy, on one machine or a cluster) give the same
+  :class:`EvaluationResult` (timings aside) for the same seeds and ``num_envs``.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.envs import EnvBase
+from torchrl import torchrl_logger
+from torchrl.envs import Compose, EnvBase, TransformedEnv
+from torchrl.envs.batched_envs import BatchedEnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
-__all__ = ["EvaluationResult", "evaluate_policy"]
+__all__ = [
+    "EVAL_BACKENDS",
+    "EvaluationResult",
+    "check_eval_backend",
+    "evaluate_policy",
+    "evaluate_policy_ray",
+    "evaluate_with_backend",
+]
 
 _EXPLORATION = {"random": ExplorationType.RANDOM, "deterministic": ExplorationType.DETERMINISTIC}
+#: The evaluation backends (see the module docstring): same results, different placement.
+EVAL_BACKENDS: tuple[str, ...] = ("serial", "parallel", "ray")
+_NOISE_SEED_STRIDE = 100_003
 
 
 @dataclass
@@ -29,13 +64,22 @@ class EvaluationResult:
     """Outcome of :func:`evaluate_policy`.
 
     Attributes:
-        episodes: episodes run.
+        episodes: episodes asked for, hence the denominator (episodes that failed on an env fault
+            included).
         successes: successful episodes.
         success_rate: ``successes / episodes``.
         steps_to_success: env steps to the first success, for each successful episode.
-        seconds: wall time of the rollouts.
+        seconds: wall time of the rollouts (for Ray, after its workers have started).
         episodes_per_second: throughput.
-        per_episode: success of each episode, in order (round by round, env by env).
+        per_episode: success of each episode, in order (round by round, env by env); an episode
+            recorded as failed (see ``errors``) is ``False``.
+        errors: the episodes whose round still failed after the retries, each
+            ``{"episode", "round", "env", "reason"}``: counted as unsuccessful, never dropped.
+        faults: every env / worker fault caught, each ``{"round", "attempt", "reason",
+            "outcome"}`` with ``outcome`` ``"retried"`` (the round was re-run) or
+            ``"recorded"`` (retries exhausted: its episodes are in ``errors``).
+        backend: where the rollouts ran (:data:`EVAL_BACKENDS`).
+        workers: processes that stepped the envs (``1`` for ``"serial"``).
 
     Examples:
         What :func:`evaluate_policy` returns for 4 episodes of which 3 succeed (the steps are
@@ -49,6 +93,8 @@ class EvaluationResult:
         True
         >>> json.loads(json.dumps(result.to_dict())) == result.to_dict()  # JSON-ready
         True
+        >>> result.errors, result.faults  # no env fault
+        ([], [])
     """
 
     episodes: int
@@ -58,10 +104,253 @@ class EvaluationResult:
     seconds: float = 0.0
     episodes_per_second: float = 0.0
     per_episode: list[bool] = field(default_factory=list)
+    errors: list[dict[str, Any]] = field(default_factory=list)
+    faults: list[dict[str, Any]] = field(default_factory=list)
+    backend: str = "serial"
+    workers: int = 1
 
     def to_dict(self) -> dict[str, Any]:
         """The fields as a plain, JSON-serialisable dict."""
         return asdict(self)
+
+
+# ----------------------------------------------------------------------------- rounds
+
+
+class _PolicyError(Exception):
+    """An exception raised by the actor (not an env fault: never retried)."""
+
+
+class _FlagPolicyErrors(TensorDictModuleBase):
+    """Runs the actor and tags what it raises, so that env faults and policy bugs part ways."""
+
+    def __init__(self, actor: TensorDictModuleBase) -> None:
+        super().__init__()
+        self.actor = actor
+        self.in_keys = list(getattr(actor, "in_keys", []))
+        self.out_keys = list(getattr(actor, "out_keys", []))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        try:
+            return self.actor(tensordict)
+        except Exception as err:  # noqa: BLE001 - re-raised, tagged
+            raise _PolicyError() from err
+
+
+def _reason(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {text[0].rstrip('.') if text else ''}".rstrip(": ")
+
+
+def _check_retries(max_retries: int) -> None:
+    if isinstance(max_retries, bool) or not isinstance(max_retries, int) or max_retries < 0:
+        raise ValueError(f"max_retries must be an integer >= 0, got {max_retries!r}.")
+
+
+class _RoundRunner:
+    """Plays rounds of a batched env, restarting and replaying it when it fails.
+
+    ``resets`` counts the full resets since the envs were built: round ``r`` starts after ``r``
+    of them, so a restarted env (or a worker handed round ``r`` first) resets ``r`` times before
+    the round's own reset, and its envs draw the same initial states as in an uninterrupted run.
+    """
+
+    def __init__(
+        self,
+        actor: TensorDictModuleBase,
+        env: EnvBase,
+        *,
+        max_steps: int,
+        seed: int,
+        success_key: Any,
+        max_retries: int,
+    ) -> None:
+        if len(env.batch_size) != 1:
+            raise ValueError(
+                f"evaluate_policy needs a batched env with batch_size [num_envs], got "
+                f"{tuple(env.batch_size)} (wrap it in a SerialEnv, or use make_policy_env)."
+            )
+        _check_retries(max_retries)
+        self.env = env
+        self.base = env.base_env if isinstance(env, TransformedEnv) else env
+        self.num_envs = env.batch_size[0]
+        self.policy = _FlagPolicyErrors(actor)
+        self.max_steps = max_steps
+        self.seed = seed
+        self.success_key = success_key
+        self.max_retries = max_retries
+        self.resets = 0
+        self._broken = False
+        # Transforms that count episodes themselves (the random-goal ablation's
+        # GoalPrototypeTransform, one goal per episode index): set to round r's first episode
+        # before each attempt, so that a retried or remotely run round draws the same goals.
+        transforms = []
+        if isinstance(env, TransformedEnv):
+            t = env.transform
+            transforms = list(t) if isinstance(t, Compose) else [t]
+        self._counters = [t for t in transforms if hasattr(t, "_episodes_started")]
+        self._counter_start = [t._episodes_started for t in self._counters]
+
+    def _restart(self) -> None:
+        """Closes the batched env and starts it again: its envs are built anew."""
+        self._broken = True
+        try:
+            self.base.close(raise_if_closed=False)
+        except Exception as err:  # noqa: BLE001 - a dead worker makes the shutdown complain
+            torchrl_logger.info(f"evaluation: closing the failed env raised {_reason(err)}")
+        # A ParallelEnv whose worker died is left half-closed (workers gone, is_closed False).
+        self.base.is_closed = True
+        self.base.start()
+        self.resets = 0
+        self._broken = False
+
+    def _fast_forward(self, r: int) -> None:
+        if self._broken or self.resets > r:
+            self._restart()
+        while self.resets < r:
+            self.base.reset()
+            self.resets += 1
+
+    def run_round(self, r: int) -> dict[str, Any]:
+        """``{"round", "success" [num_envs], "steps" [num_envs], "faults", "error"}``."""
+        faults: list[dict[str, Any]] = []
+        attempt = 0
+        while True:
+            attempt += 1
+            try:
+                self._fast_forward(r)
+                for t, first in zip(self._counters, self._counter_start, strict=True):
+                    t._episodes_started = first + r * self.num_envs  # as after r full resets
+                torch.manual_seed(self.seed * _NOISE_SEED_STRIDE + r)
+                with torch.no_grad():
+                    rollout = self.env.rollout(
+                        self.max_steps,
+                        self.policy,
+                        break_when_any_done=False,
+                        break_when_all_done=True,
+                    )
+                self.resets = r + 1
+            except _PolicyError as err:
+                raise err.__cause__ from None
+            except Exception as err:  # noqa: BLE001 - an env fault: restart, retry or record
+                reason = _reason(err)
+                outcome = "retried" if attempt <= self.max_retries else "recorded"
+                faults.append(
+                    {"round": r, "attempt": attempt, "reason": reason, "outcome": outcome}
+                )
+                torchrl_logger.warning(
+                    f"evaluation: round {r} (episodes {r * self.num_envs}-"
+                    f"{(r + 1) * self.num_envs - 1}) failed on attempt {attempt}: {reason}; "
+                    + (
+                        "restarting the envs and re-running it"
+                        if outcome == "retried"
+                        else "retries exhausted, its episodes are recorded as failed"
+                    )
+                )
+                if not isinstance(self.base, BatchedEnvBase):
+                    raise RuntimeError(
+                        f"evaluation: round {r} failed ({reason}) and a "
+                        f"{type(self.base).__name__} cannot be restarted: evaluate in a SerialEnv "
+                        "or ParallelEnv (make_policy_env) to get retries."
+                    ) from err
+                try:
+                    self._restart()
+                except Exception as restart_err:  # noqa: BLE001 - tried again before the next run
+                    torchrl_logger.warning(
+                        f"evaluation: restarting the envs failed: {_reason(restart_err)}"
+                    )
+                    self._broken = True
+                if outcome == "recorded":
+                    return {
+                        "round": r,
+                        "success": [False] * self.num_envs,
+                        "steps": [None] * self.num_envs,
+                        "faults": faults,
+                        "error": reason,
+                    }
+                continue
+            success = rollout.get(self.success_key).reshape(self.num_envs, rollout.shape[-1])
+            steps = []
+            for j in range(self.num_envs):
+                hits = success[j].nonzero()
+                steps.append(int(hits[0, 0]) + 1 if hits.numel() else None)
+            return {
+                "round": r,
+                "success": [s is not None for s in steps],
+                "steps": steps,
+                "faults": faults,
+                "error": None,
+            }
+
+
+def _merge(
+    outcomes: list[dict[str, Any]],
+    episodes: int,
+    num_envs: int,
+    seconds: float,
+    backend: str,
+    workers: int,
+) -> EvaluationResult:
+    """Round outcomes (in round order) -> the result of the first ``episodes`` episodes."""
+    per_episode: list[bool] = []
+    steps_to_success: list[int] = []
+    errors: list[dict[str, Any]] = []
+    faults: list[dict[str, Any]] = []
+    for out in outcomes:
+        faults += out["faults"]
+        for j in range(num_envs):
+            episode = out["round"] * num_envs + j
+            if episode >= episodes:
+                break
+            per_episode.append(out["success"][j])
+            if out["steps"][j] is not None:
+                steps_to_success.append(out["steps"][j])
+            if out["error"] is not None:
+                errors.append(
+                    {"episode": episode, "round": out["round"], "env": j, "reason": out["error"]}
+                )
+    if errors and len(errors) == episodes:
+        raise RuntimeError(
+            f"evaluation failed: every round failed on an env fault after its retries; "
+            f"last reason: {errors[-1]['reason']}"
+        )
+    if errors:
+        torchrl_logger.warning(
+            f"evaluation: {len(errors)} of {episodes} episodes recorded as failed after env "
+            f"faults (counted as unsuccessful): {sorted({e['reason'] for e in errors})}"
+        )
+    successes = sum(per_episode)
+    return EvaluationResult(
+        episodes=episodes,
+        successes=successes,
+        success_rate=successes / episodes,
+        steps_to_success=steps_to_success,
+        seconds=round(seconds, 3),
+        episodes_per_second=episodes / max(seconds, 1e-9),
+        per_episode=per_episode,
+        errors=errors,
+        faults=faults,
+        backend=backend,
+        workers=workers,
+    )
+
+
+def _check_common(episodes: int, exploration: str) -> None:
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}.")
+    if exploration not in _EXPLORATION:
+        raise ValueError(
+            f"unknown exploration {exploration!r}; accepted values: {list(_EXPLORATION)}."
+        )
+
+
+def _local_backend(env: EnvBase) -> tuple[str, int]:
+    from torchrl.envs import ParallelEnv
+
+    base = env.base_env if isinstance(env, TransformedEnv) else env
+    if isinstance(base, ParallelEnv):
+        return "parallel", base.num_workers
+    return "serial", 1
 
 
 def evaluate_policy(
@@ -74,13 +363,16 @@ def evaluate_policy(
     seed: int = 0,
     success_key: Any = ("next", "success"),
     progress: bool = False,
+    max_retries: int = 2,
 ) -> EvaluationResult:
     """Runs ``episodes`` episodes of ``actor`` in the batched ``env`` and counts successes.
 
     Args:
         actor: a TorchRL actor (e.g. :func:`~torchrl_core.pipeline.make_chunk_actor`).
         env: a batched env, ``batch_size = [num_envs]`` (e.g.
-            :func:`~torchrl_core.pipeline.make_policy_env`); its own seeds fix the episodes.
+            :func:`~torchrl_core.pipeline.make_policy_env`); its own seeds fix the episodes. A
+            :class:`~torchrl.envs.SerialEnv` runs the envs in this process, a
+            :class:`~torchrl.envs.ParallelEnv` in one worker process each (same results).
         episodes: number of episodes (>= 1); the last round may run more envs than needed, the
             extra episodes are not counted.
         max_steps: step limit of an episode (use the env's ``max_episode_steps``).
@@ -89,6 +381,12 @@ def evaluate_policy(
         seed: seeds the actor's noise (the caller's torch RNG is left untouched).
         success_key: the per-step success entry of the rollout.
         progress: show a progress bar.
+        max_retries: re-runs of a round whose env raised or whose worker died (after a restart
+            of the envs); a round that fails ``max_retries + 1`` times is recorded as failed
+            (see :class:`EvaluationResult`). ``0``: record at the first fault.
+
+    Raises:
+        RuntimeError: every round failed on env faults (nothing was evaluated).
 
     Examples:
         >>> from torchrl_core.pipeline import PolicyConfig, build_policy, make_chunk_actor, make_policy_env
@@ -100,55 +398,329 @@ def evaluate_policy(
         >>> policy, _ = build_policy(cfg, ObsActionNormalizer().fit(data, ["action", "state"]))
         >>> env = make_policy_env("reach", cfg, num_envs=2, max_episode_steps=20)
         >>> result = evaluate_policy(make_chunk_actor(policy, 2, 8), env, 3, max_steps=20)
-        >>> result.episodes, len(result.per_episode)
-        (3, 3)
+        >>> result.episodes, len(result.per_episode), result.errors
+        (3, 3, [])
         >>> env.close()
     """
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes must be a positive integer, got {episodes!r}.")
-    if exploration not in _EXPLORATION:
-        raise ValueError(
-            f"unknown exploration {exploration!r}; accepted values: {list(_EXPLORATION)}."
-        )
-    if len(env.batch_size) != 1:
-        raise ValueError(
-            f"evaluate_policy needs a batched env with batch_size [num_envs], got "
-            f"{tuple(env.batch_size)} (wrap it in a SerialEnv, or use make_policy_env)."
-        )
-    num_envs = env.batch_size[0]
-    rounds = math.ceil(episodes / num_envs)
-    per_episode: list[bool] = []
-    steps_to_success: list[int] = []
+    _check_common(episodes, exploration)
+    runner = _RoundRunner(
+        actor, env, max_steps=max_steps, seed=seed, success_key=success_key, max_retries=max_retries
+    )
+    backend, workers = _local_backend(env)
+    rounds = math.ceil(episodes / runner.num_envs)
     bar = tqdm(total=episodes, desc="evaluation", unit="episode", disable=not progress)
     start = time.perf_counter()
     was_training = actor.training
     actor.eval()
-    with torch.random.fork_rng(), set_exploration_type(_EXPLORATION[exploration]):
-        for r in range(rounds):
-            torch.manual_seed(seed * 100_003 + r)
-            with torch.no_grad():
-                rollout = env.rollout(
-                    max_steps, actor, break_when_any_done=False, break_when_all_done=True
-                )
-            success = rollout.get(success_key).reshape(num_envs, rollout.shape[-1])
-            for j in range(num_envs):
-                if len(per_episode) == episodes:
-                    break
-                hits = success[j].nonzero()
-                per_episode.append(bool(hits.numel()))
-                if hits.numel():
-                    steps_to_success.append(int(hits[0, 0]) + 1)
-                bar.update(1)
-    actor.train(was_training)
-    bar.close()
-    seconds = time.perf_counter() - start
-    successes = sum(per_episode)
-    return EvaluationResult(
-        episodes=episodes,
-        successes=successes,
-        success_rate=successes / episodes,
-        steps_to_success=steps_to_success,
-        seconds=round(seconds, 3),
-        episodes_per_second=episodes / max(seconds, 1e-9),
-        per_episode=per_episode,
+    outcomes = []
+    try:
+        with torch.random.fork_rng(), set_exploration_type(_EXPLORATION[exploration]):
+            for r in range(rounds):
+                outcomes.append(runner.run_round(r))
+                bar.update(min(runner.num_envs, episodes - bar.n))
+    finally:
+        actor.train(was_training)
+        bar.close()
+    return _merge(
+        outcomes, episodes, runner.num_envs, time.perf_counter() - start, backend, workers
     )
+
+
+# ----------------------------------------------------------------------------- Ray
+
+
+def _import_ray():
+    try:
+        import ray
+    except ImportError as err:
+        raise ImportError(
+            "the 'ray' evaluation backend needs Ray, which is not installed: `pip install ray` "
+            "(an optional dependency). Without it, use backend='serial' or 'parallel'."
+        ) from err
+    return ray
+
+
+class _RoundWorker:
+    """The body of a Ray actor: its own envs and copy of the policy; plays the rounds it is given."""
+
+    def __init__(
+        self,
+        make_env: Callable[[], EnvBase],
+        make_actor: Callable[[], TensorDictModuleBase],
+        settings: dict[str, Any],
+    ) -> None:
+        torch.set_num_threads(1)  # one actor per CPU: intra-op threads would only contend
+        self.exploration = _EXPLORATION[settings.pop("exploration")]
+        self.env = make_env()
+        self.actor = make_actor()
+        self.actor.eval()
+        self.runner = _RoundRunner(self.actor, self.env, **settings)
+
+    def num_envs(self) -> int:
+        return self.runner.num_envs
+
+    def run(self, r: int) -> dict[str, Any]:
+        with torch.random.fork_rng(), set_exploration_type(self.exploration):
+            return self.runner.run_round(r)
+
+
+def evaluate_policy_ray(
+    make_env: Callable[[], EnvBase],
+    make_actor: Callable[[], TensorDictModuleBase],
+    episodes: int,
+    *,
+    workers: int,
+    max_steps: int,
+    exploration: str = "random",
+    seed: int = 0,
+    success_key: Any = ("next", "success"),
+    progress: bool = False,
+    max_retries: int = 2,
+    ray_init_kwargs: dict[str, Any] | None = None,
+) -> EvaluationResult:
+    """:func:`evaluate_policy` with its rounds spread over ``workers`` Ray actors.
+
+    Each actor builds its own batched env (``make_env()``, e.g. a ``SerialEnv`` from
+    :func:`~torchrl_core.pipeline.make_policy_env`) and actor (``make_actor()``) and plays the
+    rounds it is handed, in increasing order, replaying its envs to each round's initial states
+    (see the module docstring): the result is the one :func:`evaluate_policy` gives on
+    ``make_env()`` in this process, for any number of workers. Ray is an optional dependency,
+    imported here; a Ray cluster already connected to (``ray.init(address=...)``) is used as it
+    is, otherwise a local one is started with ``ray_init_kwargs``.
+
+    Faults: env faults inside an actor are handled there as in :func:`evaluate_policy`; an actor
+    that dies (its process killed, out of memory) is replaced by a fresh one and its round re-run,
+    up to ``max_retries`` times per round, then recorded as failed.
+
+    Args:
+        make_env: builds the batched env, in the actor (pickled by Ray).
+        make_actor: builds the policy's actor, in the actor (pickled by Ray).
+        episodes, max_steps, exploration, seed, success_key, progress, max_retries: as for
+            :func:`evaluate_policy`.
+
+    Keyword Args:
+        workers: Ray actors (one CPU each).
+        ray_init_kwargs: arguments of ``ray.init`` when no Ray runtime is running yet.
+
+    Raises:
+        ImportError: Ray is not installed (the message says how to install it).
+
+    Examples:
+        >>> import functools
+        >>> from torchrl_core.pipeline import PolicyConfig, build_policy, make_chunk_actor, make_policy_env
+        >>> from torchrl_core.modules import ObsActionNormalizer
+        >>> from tensordict import TensorDict
+        >>> import torch
+        >>> cfg = PolicyConfig(obs="state", goal="none", backbone="mp1")
+        >>> data = TensorDict(action=torch.rand(10, 4) * 2 - 1, state=torch.randn(10, 18), batch_size=[10])
+        >>> policy, _ = build_policy(cfg, ObsActionNormalizer().fit(data, ["action", "state"]))
+        >>> make_env = functools.partial(make_policy_env, "reach", cfg, num_envs=2, max_episode_steps=20)
+        >>> make_actor = functools.partial(make_chunk_actor, policy, 2, 8)
+        >>> result = evaluate_policy_ray(make_env, make_actor, 4, workers=2, max_steps=20)  # doctest: +SKIP
+        >>> result.backend, result.workers  # doctest: +SKIP
+        ('ray', 2)
+    """
+    _check_common(episodes, exploration)
+    _check_retries(max_retries)
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}.")
+    ray = _import_ray()
+    if not ray.is_initialized():
+        ray.init(
+            **{"include_dashboard": False, "logging_level": "WARNING", **(ray_init_kwargs or {})}
+        )
+    remote_worker = ray.remote(num_cpus=1)(_RoundWorker)
+    settings = {
+        "exploration": exploration,
+        "max_steps": max_steps,
+        "seed": seed,
+        "success_key": success_key,
+        "max_retries": max_retries,
+    }
+
+    def spawn():
+        return remote_worker.remote(make_env, make_actor, dict(settings))
+
+    actors = [spawn() for _ in range(workers)]
+    bar = tqdm(total=episodes, desc="evaluation (ray)", unit="episode", disable=not progress)
+    try:
+        try:
+            sizes = ray.get([actor.num_envs.remote() for actor in actors])
+        except ray.exceptions.RayError as err:
+            raise RuntimeError(
+                "evaluation (ray): the workers could not build their env and actor (make_env "
+                "and make_actor must be importable and picklable where Ray runs them)"
+            ) from err
+        num_envs = sizes[0]
+        start = time.perf_counter()  # the rollouts' time, as evaluate_policy's (start-up aside)
+        rounds = math.ceil(episodes / num_envs)
+        todo = deque(range(rounds))
+        outcomes: dict[int, dict[str, Any]] = {}
+        deaths: dict[int, list[dict[str, Any]]] = {}
+        pending: dict[Any, tuple[int, int]] = {}
+
+        def submit(idx: int) -> None:
+            if todo:
+                r = todo.popleft()
+                pending[actors[idx].run.remote(r)] = (idx, r)
+
+        for idx in range(workers):
+            submit(idx)
+        while pending:
+            (ref,), _ = ray.wait(list(pending), num_returns=1)
+            idx, r = pending.pop(ref)
+            try:
+                out = ray.get(ref)
+            except (ray.exceptions.RayActorError, ray.exceptions.WorkerCrashedError) as err:
+                faults = deaths.setdefault(r, [])
+                outcome = "retried" if len(faults) < max_retries else "recorded"
+                reason = f"Ray actor died: {_reason(err)}"
+                faults.append(
+                    {"round": r, "attempt": len(faults) + 1, "reason": reason, "outcome": outcome}
+                )
+                torchrl_logger.warning(
+                    f"evaluation (ray): worker {idx} died in round {r}: {reason}; starting a new "
+                    + (
+                        "one and re-running the round"
+                        if outcome == "retried"
+                        else "one, round recorded as failed"
+                    )
+                )
+                ray.kill(actors[idx], no_restart=True)
+                actors[idx] = spawn()
+                if outcome == "retried":
+                    todo.appendleft(r)
+                else:
+                    outcomes[r] = {
+                        "round": r,
+                        "success": [False] * num_envs,
+                        "steps": [None] * num_envs,
+                        "faults": [],
+                        "error": reason,
+                    }
+                submit(idx)
+                continue
+            except ray.exceptions.RayTaskError as err:  # the actor raised: a policy error
+                raise RuntimeError(f"evaluation (ray): round {r} raised in worker {idx}") from err
+            outcomes[r] = out
+            bar.update(min(num_envs, episodes - bar.n))
+            submit(idx)
+        ordered = []
+        for r in range(rounds):
+            out = dict(outcomes[r])
+            out["faults"] = deaths.get(r, []) + out["faults"]
+            ordered.append(out)
+    finally:
+        bar.close()
+        for actor in actors:
+            ray.kill(actor, no_restart=True)
+    return _merge(ordered, episodes, num_envs, time.perf_counter() - start, "ray", workers)
+
+
+# ----------------------------------------------------------------------------- one switch
+
+
+def check_eval_backend(backend: str, workers: int | None, num_envs: int) -> int:
+    """Validates a backend choice; returns the number of worker processes it uses.
+
+    ``"serial"``: 1 (this process); ``"parallel"``: one process per env, so ``workers`` is
+    ``num_envs`` (or must equal it); ``"ray"``: ``workers`` actors (default 1), each with
+    ``num_envs`` envs.
+
+    Examples:
+        >>> check_eval_backend("parallel", None, 4), check_eval_backend("ray", 3, 4)
+        (4, 3)
+        >>> check_eval_backend("threads", None, 4)
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown evaluation backend 'threads'; accepted values: ['serial', 'parallel', 'ray'].
+    """
+    if backend not in EVAL_BACKENDS:
+        raise ValueError(
+            f"unknown evaluation backend {backend!r}; accepted values: {list(EVAL_BACKENDS)}."
+        )
+    if workers is not None and (
+        isinstance(workers, bool) or not isinstance(workers, int) or workers < 1
+    ):
+        raise ValueError(f"workers must be a positive integer, got {workers!r}.")
+    if backend == "serial":
+        if workers not in (None, 1):
+            raise ValueError(
+                f"the serial backend runs in this process (workers=1), got workers={workers}; "
+                "use backend='parallel' (one process per env) or 'ray'."
+            )
+        return 1
+    if backend == "parallel":
+        if workers not in (None, num_envs):
+            raise ValueError(
+                f"the parallel backend (TorchRL's ParallelEnv) runs one worker process per env: "
+                f"workers={workers} differs from num_envs={num_envs}; set num_envs={workers}."
+            )
+        return num_envs
+    return 1 if workers is None else workers
+
+
+def evaluate_with_backend(
+    make_env: Callable[..., EnvBase],
+    make_actor: Callable[[], TensorDictModuleBase],
+    episodes: int,
+    *,
+    backend: str = "serial",
+    workers: int | None = None,
+    max_steps: int,
+    exploration: str = "random",
+    seed: int = 0,
+    success_key: Any = ("next", "success"),
+    progress: bool = False,
+    max_retries: int = 2,
+) -> EvaluationResult:
+    """Evaluation with the backend chosen by one value (results do not depend on it).
+
+    Args:
+        make_env: ``make_env(parallel=False|True)`` builds the batched env (e.g. a
+            ``functools.partial`` of :func:`~torchrl_core.pipeline.make_policy_env`).
+        make_actor: builds the actor.
+        episodes, max_steps, exploration, seed, success_key, progress, max_retries: as for
+            :func:`evaluate_policy`.
+
+    Keyword Args:
+        backend: one of :data:`EVAL_BACKENDS` (see :func:`check_eval_backend`).
+        workers: worker processes (``"parallel"``: the env count; ``"ray"``: actors).
+
+    Examples:
+        >>> import functools
+        >>> from torchrl_core.pipeline import PolicyConfig, build_policy, make_chunk_actor, make_policy_env
+        >>> from torchrl_core.modules import ObsActionNormalizer
+        >>> from tensordict import TensorDict
+        >>> import torch
+        >>> cfg = PolicyConfig(obs="state", goal="none", backbone="mp1")
+        >>> data = TensorDict(action=torch.rand(10, 4) * 2 - 1, state=torch.randn(10, 18), batch_size=[10])
+        >>> policy, _ = build_policy(cfg, ObsActionNormalizer().fit(data, ["action", "state"]))
+        >>> make_env = functools.partial(make_policy_env, "reach", cfg, num_envs=2, max_episode_steps=10)
+        >>> make_actor = functools.partial(make_chunk_actor, policy, 2, 8)
+        >>> result = evaluate_with_backend(make_env, make_actor, 2, backend="serial", max_steps=10)
+        >>> result.backend, result.episodes
+        ('serial', 2)
+    """
+    if backend not in EVAL_BACKENDS:
+        check_eval_backend(backend, workers, 1)
+    kwargs = {
+        "max_steps": max_steps,
+        "exploration": exploration,
+        "seed": seed,
+        "success_key": success_key,
+        "progress": progress,
+        "max_retries": max_retries,
+    }
+    if backend == "ray":
+        check_eval_backend(backend, workers, 1)
+        return evaluate_policy_ray(
+            make_env, make_actor, episodes, workers=1 if workers is None else workers, **kwargs
+        )
+    env = make_env(parallel=backend == "parallel")
+    try:
+        check_eval_backend(backend, workers, env.batch_size[0] if env.batch_size else 1)
+        return evaluate_policy(make_actor(), env, episodes, **kwargs)
+    finally:
+        if not env.is_closed:
+            env.close()

@@ -13,6 +13,7 @@ goal table), so :func:`load_policy` needs nothing else.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import time
@@ -60,7 +61,11 @@ from torchrl_core.pipeline.distributed import (
     distributed_session,
     shard_bounds,
 )
-from torchrl_core.pipeline.evaluation import EvaluationResult, evaluate_policy
+from torchrl_core.pipeline.evaluation import (
+    EvaluationResult,
+    evaluate_policy,
+    evaluate_with_backend,
+)
 from torchrl_core.pipeline.policy_config import PolicyConfig, build_policy, check_positive_int
 from torchrl_core.pipeline.policy_env import make_chunk_actor, make_policy_env
 from torchrl_core.transforms import GoalPrototypeTransform, OutcomeEmbeddingTransform
@@ -322,22 +327,38 @@ class PolicyBundle:
         seed: int = SEED_OFFSETS["eval"],
         noise_seed: int = 0,
         progress: bool = False,
+        backend: str = "serial",
+        workers: int | None = None,
+        max_retries: int = 2,
         **env_kwargs: Any,
     ) -> EvaluationResult:
-        """Success rate on ``episodes`` episodes of ``task`` (seeds from ``seed`` on)."""
-        env = self.make_env(
+        """Success rate on ``episodes`` episodes of ``task`` (seeds from ``seed`` on).
+
+        ``backend`` (``"serial"``, ``"parallel"`` or ``"ray"``, with ``workers``) only places
+        the rollouts; env faults are retried ``max_retries`` times per round
+        (:mod:`~torchrl_core.pipeline.evaluation`).
+        """
+        if env_kwargs.pop("parallel", False) and backend == "serial":
+            backend = "parallel"  # the older spelling
+        make_env = functools.partial(
+            self.make_env,
             task,
             num_envs=min(num_envs, episodes),
             seed=seed,
             max_episode_steps=max_steps,
             **env_kwargs,
         )
-        try:
-            return evaluate_policy(
-                self.actor(), env, episodes, max_steps=max_steps, seed=noise_seed, progress=progress
-            )
-        finally:
-            env.close()
+        return evaluate_with_backend(
+            make_env,
+            self.actor,
+            episodes,
+            backend=backend,
+            workers=workers,
+            max_steps=max_steps,
+            seed=noise_seed,
+            progress=progress,
+            max_retries=max_retries,
+        )
 
 
 # ----------------------------------------------------------------------------- data

@@ -36,6 +36,7 @@ from torchrl_core._io import atomic_write_text
 from torchrl_core.data import DemonstratorConfig, ObservationConfig, generate_task_datasets
 from torchrl_core.envs.tasks import TASK_GROUPS, resolve_task_name
 from torchrl_core.pipeline._device import check_device_name, resolve_device
+from torchrl_core.pipeline.evaluation import check_eval_backend
 from torchrl_core.pipeline.policy_config import BACKBONE_NAMES, GOAL_METHODS, PolicyConfig
 from torchrl_core.pipeline.results import CellResult, write_report
 
@@ -149,6 +150,11 @@ class StudyConfig:
             the architecture under ``"policy"`` (:class:`~torchrl_core.pipeline.PolicyConfig`).
         final_episodes: episodes of the final-checkpoint evaluation, per task.
         final_envs: envs stepped together in the final evaluation.
+        final_backend: where the final evaluation's envs run, ``"serial"`` (this process),
+            ``"parallel"`` (TorchRL ``ParallelEnv``: one process per env) or ``"ray"``
+            (``final_workers`` Ray actors); the results do not depend on it, so it is not part
+            of a cell's fingerprint (:mod:`~torchrl_core.pipeline.evaluation`).
+        final_workers: worker processes of the final evaluation (``"ray"``: actors).
         multi_task: one policy over all tasks per (method, seed) instead of one per task.
         settings: the ablation rows (default: one ``default`` setting).
         paper_reference: the paper's reported numbers ``{method: {group_or_task: percent}}``.
@@ -187,6 +193,8 @@ class StudyConfig:
     stage3: dict[str, Any] = field(default_factory=dict)
     final_episodes: int = 100
     final_envs: int = 4
+    final_backend: str = "serial"
+    final_workers: int | None = None
     multi_task: bool = False
     settings: list[StudySetting] = field(default_factory=lambda: [StudySetting()])
     paper_reference: dict[str, dict[str, float]] | None = None
@@ -194,6 +202,7 @@ class StudyConfig:
 
     def __post_init__(self) -> None:
         self.device = check_device_name(self.device)
+        check_eval_backend(self.final_backend, self.final_workers, self.final_envs)
         tasks: list[str] = []
         for name in self.tasks:
             group = TASK_GROUPS.get(str(name).lower().replace("-", "_"))
@@ -549,6 +558,7 @@ class _Runner:
         bundle = load_policy(trained.policy_path, map_location=resolve_device(train_cfg.device))
         start = time.perf_counter()
         cells = []
+        eval_faults: dict[str, Any] = {}
         for task in bundle.tasks:
             final = bundle.evaluate(
                 task,
@@ -556,7 +566,11 @@ class _Runner:
                 num_envs=self.cfg.final_envs,
                 max_steps=train_cfg.eval_max_steps,
                 noise_seed=cell.seed,
+                backend=self.cfg.final_backend,
+                workers=self.cfg.final_workers,
             )
+            if final.faults:  # env faults met (and retried or recorded) in the evaluation
+                eval_faults[task] = {"faults": final.faults, "errors": final.errors}
             evaluations = [{"step": e["step"], **e["tasks"][task]} for e in trained.evaluations]
             cells.append(
                 CellResult(
@@ -582,6 +596,7 @@ class _Runner:
                     "fingerprint": fingerprint,
                     "seconds": {k: round(v, 1) for k, v in timings.items()},
                     "train_iterations_per_second": round(trained.iterations_per_second, 2),
+                    **({"evaluation_faults": eval_faults} if eval_faults else {}),
                 },
                 indent=2,
             ),
@@ -637,9 +652,11 @@ def run_study(
     wanted = cfg.to_dict()
     if config_file.is_file():
         saved = json.loads(config_file.read_text())
-        # the device is not part of a study's identity: a study may resume on another one
-        saved.pop("device", None)
-        same = {k: v for k, v in json.loads(json.dumps(wanted)).items() if k != "device"}
+        # where it runs (device, evaluation backend) is not part of a study's identity: a
+        # study may resume on another device or backend (older configs lack the backend keys)
+        placement = ("device", "final_backend", "final_workers")
+        saved = {k: v for k, v in saved.items() if k not in placement}
+        same = {k: v for k, v in json.loads(json.dumps(wanted)).items() if k not in placement}
         if saved != same:
             raise ValueError(
                 f"{out} holds a study named {cfg.name!r} with another config; use another "
