@@ -616,5 +616,19 @@ def test_make_study_executor_kinds_and_errors(tmp_path, monkeypatch):
         make_study_executor("slurm", tmp_path / "jobs")
 
 
+def test_cli_study_executor_options_are_checked_before_anything_runs(tmp_path, capsys):
+    from torchrl_core.cli import main as cli_main
+
+    out = tmp_path / "never"
+    base = ["study", "--config", "quickstart", "--out", str(out)]
+    assert cli_main([*base, "--executor-option", "max_workers=2"]) == 2
+    assert "needs --executor" in capsys.readouterr().err
+    assert cli_main([*base, "--executor", "processes", "--executor-option", "gpus=1"]) == 2
+    assert "takes only max_workers" in capsys.readouterr().err
+    assert cli_main([*base, "--executor", "processes", "--executor-option", "oops"]) == 2
+    assert "KEY=VALUE" in capsys.readouterr().err
+    assert not out.exists()
+
+
 if __name__ == "__main__":  # the torchrun worker
     _worker(Path(sys.argv[1]), Path(sys.argv[2]))
