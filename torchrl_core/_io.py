@@ -1,36 +1,608 @@
-"""Atomic file writes: a crash or an interrupt never leaves a half-written file in place."""
+"""Atomic, checksummed files: a crash never leaves a half-written file in place, and a file that
+was damaged after it was written is refused on load with a message that says what to do.
+
+What is atomic
+    Every file is written to a hidden temporary file (or folder) beside its target, flushed and
+    fsynced, then renamed into place with :func:`os.replace` (the parent folder is fsynced after
+    the rename). A reader sees the previous complete file or the new complete file, never a part
+    of one. Temporaries left by a killed writer are hidden (``.<name>.*.tmp``), never read, and
+    removed by the next write of the same target once they are :data:`STALE_TEMP_SECONDS` old.
+
+Torch files (encoders, prototype banks, policies, training checkpoints)
+    :func:`torch.save` writes a zip archive; :func:`atomic_torch_save` puts a SHA-256 in the
+    archive's comment (the free-text field at its very end, which torch ignores). The digest covers
+    every byte torch wrote before its record directory (all record headers and data: the pickled
+    object and every tensor's bytes) and every field of that directory, and the end record is
+    checked against the directory: a one-byte change anywhere in the file is refused (tested on
+    every byte position outside the tensors' data, and on random ones inside). The object is
+    untouched: a plain :func:`torch.load` reads the file as before. :func:`verify_torch_file`
+    recomputes the digest before anything is unpickled; :func:`load_torch_file` verifies, loads
+    and checks ``format`` / ``format_version``.
+
+Files without a checksum
+    Files written before checksums existed (or by a plain :func:`torch.save`) still load: a
+    warning is logged once per file and nothing is verified. A damaged file can only fall into
+    that path if the damage erases the checksum's name from the archive's comment and leaves
+    the comment unreadable, which one damaged byte cannot do.
+
+Skipping verification
+    Verification reads each file once (SHA-256: about 0.2 s per 100 MB on one core). Set the
+    environment variable ``TORCHRL_CORE_SKIP_VERIFY=1`` to skip it everywhere (format versions
+    are still checked), or pass ``verify=False`` where a loader takes it (e.g.
+    :class:`~torchrl_core.data.DemoDataset`).
+"""
 
 from __future__ import annotations
 
+import ctypes
+import hashlib
+import json
 import os
+import struct
 import tempfile
+import time
+import zipfile
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
+from torchrl import torchrl_logger
+
+__all__ = [
+    "CHECKSUM_KEY",
+    "SKIP_VERIFY_ENV",
+    "STALE_TEMP_SECONDS",
+    "IntegrityError",
+    "atomic_torch_save",
+    "atomic_write_text",
+    "check_format",
+    "exchange_paths",
+    "fsync_dir",
+    "load_torch_file",
+    "remove_stale_temporaries",
+    "sha256_file",
+    "verification_enabled",
+    "verify_or_warn",
+    "verify_torch_file",
+]
+
+CHECKSUM_KEY = "torchrl_core_checksum"
+_CHECKSUM_SCHEME = 1
+SKIP_VERIFY_ENV = "TORCHRL_CORE_SKIP_VERIFY"
+STALE_TEMP_SECONDS = 3600.0
+_CHUNK = 8 << 20
+_ZIP_MAGIC = b"PK\x03\x04"
+_warned_unverified: set[str] = set()
 
 
-def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
-    """``torch.save`` to a temporary file beside ``path``, fsync, then rename into place."""
+class IntegrityError(ValueError):
+    """A file is incomplete, corrupted, or of another format version than this code reads.
+
+    The message names the file, what was expected and what was found, and what to do
+    (regenerate, retrain, delete the run folder, ``--overwrite``). A :class:`ValueError`.
+
+    Examples:
+        >>> import os, tempfile
+        >>> path = os.path.join(tempfile.mkdtemp(), "state.pt")
+        >>> _ = atomic_torch_save({"step": 3}, path)
+        >>> data = bytearray(open(path, "rb").read())
+        >>> data[100] ^= 0xFF  # one damaged byte
+        >>> _ = open(path, "wb").write(bytes(data))
+        >>> try:
+        ...     load_torch_file(path, what="checkpoint", fix="Delete it.")
+        ... except IntegrityError as err:
+        ...     print("does not match its checksum" in str(err), str(err).endswith("Delete it."))
+        True True
+        >>> os.remove(path)
+    """
+
+
+def verification_enabled(verify: bool = True) -> bool:
+    """``verify``, unless the environment variable ``TORCHRL_CORE_SKIP_VERIFY`` is set to ``1``.
+
+    Examples:
+        >>> verification_enabled(), verification_enabled(False)
+        (True, False)
+    """
+    return verify and os.environ.get(SKIP_VERIFY_ENV, "").strip().lower() not in (
+        "1",
+        "true",
+        "yes",
+    )
+
+
+def sha256_file(path: str | os.PathLike, *, start: int = 0, end: int | None = None) -> str:
+    """The hex SHA-256 of the bytes ``[start, end)`` of a file (the whole file by default).
+
+    Examples:
+        >>> import os, tempfile
+        >>> path = os.path.join(tempfile.mkdtemp(), "x.txt")
+        >>> _ = atomic_write_text(path, "abc")
+        >>> sha256_file(path)[:16]
+        'ba7816bf8f01cfea'
+        >>> os.remove(path)
+    """
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        _feed(digest, f, start, end)
+    return digest.hexdigest()
+
+
+def _feed(digest: Any, f: Any, start: int, end: int | None) -> None:
+    f.seek(start)
+    remaining = None if end is None else end - start
+    while remaining is None or remaining > 0:
+        chunk = f.read(_CHUNK if remaining is None else min(_CHUNK, remaining))
+        if not chunk:
+            break
+        digest.update(chunk)
+        if remaining is not None:
+            remaining -= len(chunk)
+
+
+def fsync_dir(path: str | os.PathLike) -> None:
+    """Flushes a folder's entries (a rename into it) to disk; a no-op where folders cannot be
+    opened (Windows).
+
+    Examples:
+        >>> import tempfile
+        >>> fsync_dir(tempfile.gettempdir())
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def remove_stale_temporaries(
+    parent: str | os.PathLike, pattern: str, max_age: float | None = None
+) -> list[Path]:
+    """Removes the temporaries matching ``pattern`` in ``parent`` older than ``max_age`` seconds.
+
+    Killed writers leave hidden temporaries (files or folders) beside their target. A fresh one
+    may belong to a writer that is still running, so only those untouched for ``max_age``
+    (default :data:`STALE_TEMP_SECONDS`) are removed.
+
+    Returns:
+        The paths removed.
+
+    Examples:
+        >>> import os, tempfile
+        >>> folder = tempfile.mkdtemp()
+        >>> old = os.path.join(folder, ".x.pt.abc.tmp")
+        >>> _ = open(old, "w").write("partial")
+        >>> os.utime(old, (0, 0))  # untouched since 1970
+        >>> [p.name for p in remove_stale_temporaries(folder, ".x.pt.*.tmp")]
+        ['.x.pt.abc.tmp']
+        >>> os.rmdir(folder)
+    """
+    import shutil
+
+    max_age = STALE_TEMP_SECONDS if max_age is None else max_age
+    removed = []
+    now = time.time()
+    for candidate in Path(parent).glob(pattern):
+        try:
+            if now - candidate.lstat().st_mtime < max_age:
+                continue
+            if candidate.is_dir() and not candidate.is_symlink():
+                shutil.rmtree(candidate)
+            else:
+                candidate.unlink()
+        except OSError:
+            continue  # another process removed it, or we may not: leave it
+        removed.append(candidate)
+        torchrl_logger.info(f"Removed {candidate}, left by an interrupted write")
+    return removed
+
+
+# -- torch files --------------------------------------------------------------------------------
+
+
+def _directory_listing(infos: list[zipfile.ZipInfo]) -> bytes:
+    """Every field of the records' directory entries (a zip reader may use any of them: torch's
+    treats an entry whose external attributes say "directory" as empty)."""
+    return "".join(
+        f"{i.filename}\0{i.header_offset}\0{i.compress_size}\0{i.file_size}\0{i.CRC}\0"
+        f"{i.compress_type}\0{i.flag_bits}\0{i.extract_version}\0{i.reserved}\0{i.volume}\0"
+        f"{i.internal_attr}\0{i.external_attr}\0{i.create_system}\0{i.create_version}\0"
+        f"{i.date_time}\0{i.extra.hex()}\0{i.comment.hex()}\n"
+        for i in infos
+    ).encode()
+
+
+_END_RECORD = b"PK\x05\x06"
+
+
+def _end_record_problem(f: Any, entries: int, start_dir: int) -> str | None:
+    """What is wrong with the archive's directory and end record that :mod:`zipfile` tolerates
+    but torch's reader does not (length fields, counts, offsets), if anything. ZIP64 archives
+    (over 4 GiB or 65535 records) are not checked."""
+    f.seek(start_dir)
+    tail = f.read()  # the directory, the end record and the comment: small
+    at = tail.rfind(_END_RECORD)
+    if at < 0 or len(tail) - at < 22:
+        return "it has no end record"
+    disk, cd_disk, on_disk, total, cd_size, cd_offset, comment_len = struct.unpack(
+        "<4H2LH", tail[at + 4 : at + 22]
+    )
+    if at + 22 + comment_len != len(tail):
+        return "its end record's comment length does not reach the end of the file"
+    if total == 0xFFFF or cd_offset == 0xFFFFFFFF or cd_size == 0xFFFFFFFF:
+        return None  # ZIP64: the values live in other records
+    if (disk, cd_disk) != (0, 0) or on_disk != total or total != entries:
+        return f"its end record counts {total} entries, the directory holds {entries}"
+    if cd_offset != start_dir or cd_size != at:
+        return "its end record does not match where the directory lies"
+    pos = 0
+    for _ in range(entries):  # each entry's length fields must lead exactly to the next one
+        if tail[pos : pos + 4] != b"PK\x01\x02":
+            return f"its directory entry at {start_dir + pos} is damaged"
+        name_len, extra_len, comment_len = struct.unpack("<3H", tail[pos + 28 : pos + 34])
+        pos += 46 + name_len + extra_len + comment_len
+    if pos != at:
+        return "its directory entries' lengths do not add up"
+    return None
+
+
+def _torch_digest(f: Any, covered: int, infos: list[zipfile.ZipInfo]) -> str:
+    digest = hashlib.sha256()
+    _feed(digest, f, 0, covered)
+    digest.update(_directory_listing(infos))
+    return digest.hexdigest()
+
+
+def _set_comment(f: Any, comment: bytes) -> None:
+    f.seek(0)
+    with zipfile.ZipFile(f, mode="a") as archive:
+        archive.comment = comment  # rewrites the directory (as zipfile writes it) and end record
+
+
+def _append_checksum(f: Any) -> None:
+    """Puts the checksum in the comment of the torch archive open (read + write) in ``f``."""
+    f.flush()
+    _set_comment(f, b"{}")  # first let zipfile rewrite the directory, then hash it as it is
+    f.seek(0)
+    with zipfile.ZipFile(f) as archive:
+        infos, covered = archive.infolist(), archive.start_dir
+    record = {
+        "algorithm": "sha256",
+        "scheme": _CHECKSUM_SCHEME,
+        "covered_bytes": covered,
+        "digest": _torch_digest(f, covered, infos),
+    }
+    _set_comment(f, json.dumps({CHECKSUM_KEY: record}).encode())
+
+
+def atomic_torch_save(obj: Any, path: str | os.PathLike, *, checksum: bool = True) -> Path:
+    """``torch.save`` to a temporary file beside ``path``, add a checksum, fsync, rename into place.
+
+    Args:
+        obj: what :func:`torch.save` accepts.
+        path: the destination; parent folders are created.
+
+    Keyword Args:
+        checksum: put the checksum (see the module doc) that :func:`load_torch_file` verifies in
+            the archive's comment; a plain :func:`torch.load` ignores it.
+
+    Returns:
+        ``path``.
+
+    Examples:
+        >>> import os, tempfile
+        >>> path = os.path.join(tempfile.mkdtemp(), "run", "checkpoint.pt")
+        >>> _ = atomic_torch_save({"step": 7, "w": torch.ones(3)}, path)
+        >>> torch.load(path, weights_only=True)["step"]  # a plain torch file
+        7
+        >>> verify_torch_file(path)
+        True
+        >>> os.listdir(os.path.dirname(path))  # no temporary left behind
+        ['checkpoint.pt']
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(path.parent, f".{path.name}.*.tmp")
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "wb") as f:
+        with os.fdopen(fd, "w+b") as f:
             torch.save(obj, f)
+            if checksum:
+                _append_checksum(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    fsync_dir(path.parent)
     return path
 
 
+def _mentions_checksum(f: Any) -> bool:
+    """Whether the checksum's name occurs in the file's last 64 KiB (where the comment is)."""
+    f.seek(0, os.SEEK_END)
+    f.seek(max(0, f.tell() - 22 - 0xFFFF))
+    return CHECKSUM_KEY.encode() in f.read()
+
+
+def _problem(path: Path, what: str, problem: str, fix: str) -> IntegrityError:
+    return IntegrityError(f"{what} {str(path)!r} {problem}. {fix}".rstrip())
+
+
+def _warn_unverified(
+    path: Path, what: str, by: str = "an older torchrl_core or a plain torch.save"
+) -> None:
+    """Logs, once per file and process, that a file without a checksum was loaded unchecked."""
+    key = str(Path(path).resolve())
+    if key not in _warned_unverified:
+        _warned_unverified.add(key)
+        torchrl_logger.warning(
+            f"{what} {str(path)!r} carries no checksum (written by {by}): loaded without "
+            "verification."
+        )
+
+
+def verify_torch_file(path: str | os.PathLike, *, what: str = "torch file", fix: str = "") -> bool:
+    """Checks a torch file against the checksum :func:`atomic_torch_save` stored in it.
+
+    Args:
+        path: the file.
+        what: how to name it in messages (``"policy file"``, ``"Stage-III checkpoint"``).
+        fix: what the user should do about a bad file, appended to the error message.
+
+    Returns:
+        ``True`` when the checksum matches; ``False`` when the file carries none (an older file,
+        a plain :func:`torch.save`, or not a zip archive at all: :func:`torch.load` decides).
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+        IntegrityError: the file is truncated (e.g. left by a killed writer) or its bytes do not
+            match its checksum.
+
+    Examples:
+        >>> import os, tempfile
+        >>> folder = tempfile.mkdtemp()
+        >>> path = atomic_torch_save({"w": torch.arange(1000)}, os.path.join(folder, "w.pt"))
+        >>> verify_torch_file(path)
+        True
+        >>> half = os.path.join(folder, "half.pt")  # what a writer killed halfway leaves
+        >>> _ = open(half, "wb").write(open(path, "rb").read()[:3000])
+        >>> verify_torch_file(half, fix="Write it again.")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchrl_core._io.IntegrityError: torch file '...half.pt' is incomplete or corrupt ...
+        >>> torch.save({"w": 1}, path)  # a plain torch.save: nothing to verify
+        >>> verify_torch_file(path)
+        False
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no {what} at {str(path)!r}.")
+    with open(path, "rb") as f:
+        magic = f.read(4)
+        try:
+            with zipfile.ZipFile(f) as archive:
+                infos, covered_actual = archive.infolist(), archive.start_dir
+                comment = archive.comment
+        except Exception as err:  # BadZipFile, EOFError, struct.error, UnicodeDecodeError...
+            if magic != _ZIP_MAGIC:
+                return False  # not a zip archive: a legacy torch file, or garbage (torch decides)
+            raise _problem(
+                path,
+                what,
+                f"is incomplete or corrupt (its zip directory cannot be read: {err}; a writer "
+                "killed mid-write leaves such a file, but never under the target's name)",
+                fix,
+            ) from err
+        try:
+            record = json.loads(comment)[CHECKSUM_KEY]
+            covered, expected = int(record["covered_bytes"]), str(record["digest"])
+            algorithm, scheme = record.get("algorithm"), record.get("scheme")
+        except Exception as err:  # no comment, or a damaged one (torch.save writes none)
+            if comment or _mentions_checksum(f):
+                raise _problem(
+                    path, what, f"is corrupt: its checksum cannot be read ({err!r})", fix
+                ) from err
+            return False
+        if algorithm != "sha256" or scheme != _CHECKSUM_SCHEME:
+            raise _problem(
+                path,
+                what,
+                f"has a checksum of another kind ({algorithm!r}, scheme {scheme!r}; this "
+                f"torchrl_core reads sha256 scheme {_CHECKSUM_SCHEME}): it was written by a newer "
+                "torchrl_core",
+                fix,
+            )
+        if covered != covered_actual:
+            raise _problem(
+                path,
+                what,
+                f"does not match its checksum (the checksum covers {covered} bytes, but the "
+                f"archive's directory starts at {covered_actual})",
+                fix,
+            )
+        end_problem = _end_record_problem(f, len(infos), covered_actual)
+        if end_problem is not None:
+            raise _problem(path, what, f"is corrupt: {end_problem}", fix)
+        actual = _torch_digest(f, covered, infos)
+    if actual != expected:
+        raise _problem(
+            path,
+            what,
+            f"does not match its checksum (sha256 {actual[:16]}..., expected {expected[:16]}...): "
+            "it was damaged after it was written (disk error, partial copy, edit)",
+            fix,
+        )
+    return True
+
+
+def verify_or_warn(
+    path: str | os.PathLike, *, what: str = "torch file", fix: str = "", verify: bool = True
+) -> bool:
+    """:func:`verify_torch_file`, with a logged warning (once) for a file without a checksum.
+
+    Does nothing when verification is off (``verify=False`` or ``TORCHRL_CORE_SKIP_VERIFY=1``).
+
+    Returns:
+        Whether the file was verified.
+
+    Examples:
+        >>> import os, tempfile
+        >>> path = atomic_torch_save({"a": 1}, os.path.join(tempfile.mkdtemp(), "a.pt"))
+        >>> verify_or_warn(path), verify_or_warn(path, verify=False)
+        (True, False)
+    """
+    if not verification_enabled(verify):
+        return False
+    if verify_torch_file(path, what=what, fix=fix):
+        return True
+    _warn_unverified(Path(path), what)
+    return False
+
+
+def check_format(
+    payload: Any,
+    path: str | os.PathLike,
+    *,
+    format: str,
+    version: int,
+    what: str,
+    fix: str = "",
+    legacy_ok: bool = False,
+) -> None:
+    """Refuses a loaded file whose ``"format"`` / ``"format_version"`` are not the expected ones.
+
+    Args:
+        payload: the loaded object (a dict with ``"format"`` and ``"format_version"``).
+        path: the file, for messages.
+        format: the expected format name.
+        version: the version this code reads.
+        what: how to name the file in messages.
+        fix: what to do about a refused file, appended to the message.
+        legacy_ok: accept a dict with neither entry (files of this kind written before they
+            carried a format), with a logged warning.
+
+    Raises:
+        IntegrityError: another format, or another version.
+
+    Examples:
+        >>> check_format({"format": "a", "format_version": 1}, "f.pt", format="a", version=1,
+        ...              what="file")
+        >>> check_format({"format": "a", "format_version": 2}, "f.pt", format="a", version=1,
+        ...              what="file", fix="Regenerate it.")
+        Traceback (most recent call last):
+        ...
+        torchrl_core._io.IntegrityError: file 'f.pt' has format_version 2; this torchrl_core reads version 1 only. Regenerate it.
+    """
+    path = Path(path)
+    if isinstance(payload, Mapping) and "format" not in payload and "format_version" not in payload:
+        if legacy_ok:
+            torchrl_logger.warning(
+                f"{what} {str(path)!r} carries no format version (written by an older "
+                f"torchrl_core): read as version {version}."
+            )
+            return
+    found = payload.get("format") if isinstance(payload, Mapping) else type(payload).__name__
+    if found != format:
+        raise _problem(path, what, f"has format {found!r}, expected {format!r}", fix)
+    found_version = payload.get("format_version")
+    if found_version != version:
+        raise _problem(
+            path,
+            what,
+            f"has format_version {found_version!r}; this torchrl_core reads version {version} only",
+            fix,
+        )
+
+
+def load_torch_file(
+    path: str | os.PathLike,
+    *,
+    what: str = "torch file",
+    fix: str = "",
+    format: str | None = None,
+    version: int | None = None,
+    legacy_ok: bool = False,
+    map_location: Any = "cpu",
+    weights_only: bool = True,
+    verify: bool = True,
+) -> Any:
+    """Verifies a torch file's checksum, loads it and checks its format and version.
+
+    Args:
+        path: the file.
+
+    Keyword Args:
+        what, fix: how to name the file and what to do about a bad one, in messages.
+        format, version, legacy_ok: as in :func:`check_format` (not checked when ``format`` is
+            ``None``).
+        map_location, weights_only: as in :func:`torch.load`.
+        verify: check the checksum (see :func:`verification_enabled`); a file without one is
+            loaded with a warning.
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+        IntegrityError: incomplete, corrupt, unreadable by :func:`torch.load`, or of another
+            format or version.
+
+    Examples:
+        >>> import os, tempfile
+        >>> path = os.path.join(tempfile.mkdtemp(), "ckpt.pt")
+        >>> _ = atomic_torch_save({"format": "demo", "format_version": 1, "step": 5}, path)
+        >>> load_torch_file(path, format="demo", version=1)["step"]
+        5
+        >>> load_torch_file(path, what="checkpoint", format="demo", version=2,
+        ...                 fix="Delete the run folder.")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchrl_core._io.IntegrityError: checkpoint '...ckpt.pt' has format_version 1; this torchrl_core reads version 2 only. Delete the run folder.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no {what} at {str(path)!r}.")
+    verify_or_warn(path, what=what, fix=fix, verify=verify)
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=weights_only)
+    except Exception as err:  # garbage raises UnpicklingError, EOFError, RuntimeError, KeyError...
+        raise _problem(
+            path, what, f"is not a readable torch file ({type(err).__name__}: {err})", fix
+        ) from err
+    if format is not None:
+        check_format(
+            payload,
+            path,
+            format=format,
+            version=version,
+            what=what,
+            fix=fix,
+            legacy_ok=legacy_ok,
+        )
+    return payload
+
+
+# -- text ---------------------------------------------------------------------------------------
+
+
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
-    """Writes ``text`` (UTF-8) to a temporary file beside ``path``, then renames it into place."""
+    """Writes ``text`` (UTF-8) to a temporary file beside ``path``, fsyncs it, renames it into place.
+
+    Examples:
+        >>> import os, tempfile
+        >>> path = os.path.join(tempfile.mkdtemp(), "result.json")
+        >>> _ = atomic_write_text(path, '{"ok": true}')
+        >>> open(path).read()
+        '{"ok": true}'
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(path.parent, f".{path.name}.*.tmp")
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
@@ -41,4 +613,45 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    fsync_dir(path.parent)
     return path
+
+
+# -- folders ------------------------------------------------------------------------------------
+
+_RENAME_EXCHANGE = 2  # linux/fs.h
+_AT_FDCWD = -100
+
+
+def exchange_paths(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """Atomically swaps two existing paths (Linux ``renameat2(RENAME_EXCHANGE)``).
+
+    Returns:
+        ``True`` when swapped; ``False`` where the system or the file system cannot (the caller
+        then falls back to two renames).
+
+    Examples:
+        >>> import os, tempfile
+        >>> folder = tempfile.mkdtemp()
+        >>> for name in ("a", "b"):
+        ...     os.mkdir(os.path.join(folder, name))
+        ...     _ = open(os.path.join(folder, name, name), "w").write(name)
+        >>> swapped = exchange_paths(os.path.join(folder, "a"), os.path.join(folder, "b"))
+        >>> not swapped or os.listdir(os.path.join(folder, "a")) == ["b"]
+        True
+    """
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    renameat2.argtypes = [
+        ctypes.c_int,
+        ctypes.c_char_p,
+        ctypes.c_int,
+        ctypes.c_char_p,
+        ctypes.c_uint,
+    ]
+    renameat2.restype = ctypes.c_int
+    result = renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE)
+    return result == 0

@@ -34,7 +34,7 @@ from tensordict import NestedKey, TensorDictBase
 from torch import nn
 from torchrl import torchrl_logger
 
-from torchrl_core._io import atomic_torch_save
+from torchrl_core._io import atomic_torch_save, verify_or_warn
 from torchrl_core._validation import (
     check_int,
     check_module_has_data,
@@ -884,9 +884,13 @@ class GoalPrototypeBank:
         return cls(prototypes, centres=centres, metadata=metadata)
 
 
+_REBUILD = "Delete it and build it again (`torchrl-core build-prototypes`)."
+
+
 def _read_bank_file(path: Path, map_location: Any = "cpu") -> dict[str, Any]:
     if not path.is_file():
         raise FileNotFoundError(f"no goal-prototype file at {str(path)!r}.")
+    verify_or_warn(path, what="goal-prototype file", fix=_REBUILD)  # before unpickling
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # garbage raises UnpicklingError, EOFError, RuntimeError...
@@ -902,7 +906,7 @@ def _read_bank_file(path: Path, map_location: Any = "cpu") -> dict[str, Any]:
     if version != PROTOTYPE_FORMAT_VERSION:
         raise ValueError(
             f"{str(path)!r} has format_version {version!r}; this version of torchrl_core reads "
-            f"only version {PROTOTYPE_FORMAT_VERSION}."
+            f"only version {PROTOTYPE_FORMAT_VERSION}. {_REBUILD}"
         )
     if not isinstance(payload.get("prototypes"), dict) or not payload["prototypes"]:
         raise ValueError(f"{str(path)!r} holds no prototypes.")

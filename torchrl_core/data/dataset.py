@@ -12,11 +12,20 @@ episode-level label on every step) and ``"episode_length"``. Robot demos carry `
 and ``("next", "reward")``; action-free and failed demos carry neither.
 
 Writes are atomic: data go to a hidden temporary folder next to the target, which is renamed
-into place only once complete, so an interrupted run never leaves a half-written dataset.
+into place only once complete (``metadata.json`` is its last file), so an interrupted run never
+leaves a half-written dataset. Replacing a dataset swaps the two folders in one step where the
+system allows (Linux ``renameat2``), so the path always holds the old or the new dataset.
+
+Integrity: ``metadata.json`` records the size and SHA-256 of every file under ``data/`` and a
+SHA-256 of its own content (``"integrity"``). :func:`read_metadata` checks the latter (cheap);
+:class:`DemoDataset` and :func:`verify_demo_dataset` check every file (about 0.2 s per 100 MB;
+``verify=False`` or ``TORCHRL_CORE_SKIP_VERIFY=1`` skips it). Datasets written before checksums
+existed load with a logged warning.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -32,14 +41,26 @@ from torchrl.data.datasets.common import BaseDatasetExperienceReplay
 from torchrl.data.replay_buffers import ImmutableDatasetWriter, Sampler, TensorStorage
 from torchrl.envs.transforms import Transform
 
+from torchrl_core._io import (
+    IntegrityError,
+    _warn_unverified,
+    exchange_paths,
+    fsync_dir,
+    remove_stale_temporaries,
+    sha256_file,
+    verification_enabled,
+)
+
 __all__ = [
     "DEMO_KINDS",
     "FORMAT_NAME",
     "FORMAT_VERSION",
     "DatasetFormatError",
+    "DatasetIntegrityError",
     "DemoDataset",
     "find_demo_datasets",
     "read_metadata",
+    "verify_demo_dataset",
     "write_demo_dataset",
 ]
 
@@ -48,6 +69,11 @@ FORMAT_VERSION = 1
 DEMO_KINDS = ("robot", "action_free", "failed")
 _METADATA = "metadata.json"
 _DATA = "data"
+_INTEGRITY = "integrity"
+_REGENERATE = (
+    "Regenerate it (`torchrl-core generate ... --overwrite`, or delete the folder and rerun), "
+    "or pass verify=False (TORCHRL_CORE_SKIP_VERIFY=1) to load it unchecked at your own risk."
+)
 
 
 class DatasetFormatError(ValueError):
@@ -69,8 +95,61 @@ class DatasetFormatError(ValueError):
     """
 
 
-def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
+class DatasetIntegrityError(DatasetFormatError, IntegrityError):
+    """A dataset's files do not match the checksums its ``metadata.json`` records.
+
+    Raised by :func:`verify_demo_dataset` (hence :class:`DemoDataset`) and :func:`read_metadata`:
+    a file is missing, truncated or altered after the dataset was written. Both a
+    :class:`DatasetFormatError` and a :class:`~torchrl_core._io.IntegrityError`.
+
+    Examples:
+        >>> import shutil, tempfile
+        >>> from pathlib import Path
+        >>> root = Path(tempfile.mkdtemp())
+        >>> steps = TensorDict({"state": torch.zeros(4, 2), "episode": torch.zeros(4)}, [4])
+        >>> path = write_demo_dataset(root / "demos", steps, {"task": "reach-v3"})
+        >>> with open(path / "data" / "state.memmap", "r+b") as f:  # damage one byte
+        ...     _ = f.write(bytes([1]))
+        >>> try:
+        ...     verify_demo_dataset(path)
+        ... except DatasetIntegrityError as err:
+        ...     print("state.memmap does not match its checksum" in str(err))
+        True
+        >>> shutil.rmtree(root)
+    """
+
+
+def _metadata_digest(meta: Mapping[str, Any]) -> str:
+    """SHA-256 of the metadata's canonical JSON, without the digest itself."""
+    body = dict(meta)
+    body[_INTEGRITY] = {k: v for k, v in body[_INTEGRITY].items() if k != "metadata_sha256"}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _interrupted_hint(path: Path) -> str:
+    left = sorted(
+        p.name
+        for pattern in (f".{path.name}.tmp-*", f".{path.name}.old-*")
+        for p in path.parent.glob(pattern)
+    )
+    if not left:
+        return ""
+    return (
+        f" An interrupted write left {', '.join(left)} beside it (never read as a dataset): "
+        "regenerate it (`torchrl-core generate ... --overwrite`)."
+    )
+
+
+def read_metadata(path: str | os.PathLike, *, verify: bool = True) -> dict[str, Any]:
     """Reads and validates ``<path>/metadata.json``.
+
+    Args:
+        path: the dataset folder.
+
+    Keyword Args:
+        verify: check the metadata against the SHA-256 it records (the data files are checked by
+            :func:`verify_demo_dataset`); datasets written before checksums existed have none.
 
     Returns:
         The metadata, with the ``"format"`` and ``"format_version"`` entries.
@@ -78,6 +157,7 @@ def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
     Raises:
         FileNotFoundError: the path does not exist.
         DatasetFormatError: the path holds something else, or another format version.
+        DatasetIntegrityError: the metadata does not match its recorded checksum.
 
     Examples:
         >>> import shutil, tempfile
@@ -96,7 +176,9 @@ def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
     """
     path = _as_path(path)
     if not path.exists():
-        raise FileNotFoundError(f"No demo dataset at {path}: the path does not exist.")
+        raise FileNotFoundError(
+            f"No demo dataset at {path}: the path does not exist.{_interrupted_hint(path)}"
+        )
     meta_file = path / _METADATA
     if not meta_file.is_file() or not (path / _DATA).is_dir():
         raise DatasetFormatError(
@@ -118,7 +200,98 @@ def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
             f"{path} has format version {version!r}; this torchrl_core reads version "
             f"{FORMAT_VERSION} only. Regenerate it with `torchrl-core generate ... --overwrite`."
         )
+    integrity = meta.get(_INTEGRITY)
+    if integrity is not None and verification_enabled(verify):
+        try:
+            expected = integrity["metadata_sha256"]
+            actual = _metadata_digest(meta)
+        except (TypeError, KeyError, AttributeError) as err:
+            raise DatasetIntegrityError(
+                f"{meta_file} has a damaged {_INTEGRITY!r} entry ({err!r}). {_REGENERATE}"
+            ) from err
+        if actual != expected:
+            raise DatasetIntegrityError(
+                f"{meta_file} does not match its checksum (sha256 {actual[:16]}..., recorded "
+                f"{str(expected)[:16]}...): it was altered after the dataset was written. "
+                f"{_REGENERATE}"
+            )
     return meta
+
+
+def verify_demo_dataset(path: str | os.PathLike) -> bool:
+    """Checks every file of a dataset against the sizes and SHA-256 its metadata records.
+
+    Reads each file once (about 0.2 s per 100 MB). :class:`DemoDataset` calls it on load.
+
+    Returns:
+        ``True`` when every file matches; ``False`` for a dataset written before checksums
+        existed (nothing to check).
+
+    Raises:
+        FileNotFoundError, DatasetFormatError: as in :func:`read_metadata`.
+        DatasetIntegrityError: a file is missing, has another size or other bytes.
+
+    Examples:
+        >>> import shutil, tempfile
+        >>> from pathlib import Path
+        >>> root = Path(tempfile.mkdtemp())
+        >>> steps = TensorDict({"state": torch.zeros(4, 2), "episode": torch.zeros(4)}, [4])
+        >>> verify_demo_dataset(write_demo_dataset(root / "demos", steps, {"task": "reach-v3"}))
+        True
+        >>> (root / "demos" / "data" / "episode.memmap").unlink()
+        >>> verify_demo_dataset(root / "demos")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchrl_core.data.dataset.DatasetIntegrityError: ...episode.memmap is missing ...
+        >>> shutil.rmtree(root)
+    """
+    path = Path(path)
+    meta = read_metadata(path)
+    integrity = meta.get(_INTEGRITY)
+    if integrity is None:
+        return False
+    files = integrity.get("files")
+    if integrity.get("algorithm") != "sha256" or not isinstance(files, dict):
+        raise DatasetIntegrityError(
+            f"{path / _METADATA} records checksums of an unknown kind "
+            f"({integrity.get('algorithm')!r}). {_REGENERATE}"
+        )
+    for rel, entry in sorted(files.items()):
+        file = path / rel
+        if not file.is_file():
+            raise DatasetIntegrityError(
+                f"{path}: {rel} is missing (the dataset is incomplete). {_REGENERATE}"
+            )
+        size = file.stat().st_size
+        if size != entry["bytes"]:
+            raise DatasetIntegrityError(
+                f"{path}: {rel} has {size} bytes, {entry['bytes']} expected (truncated or "
+                f"altered). {_REGENERATE}"
+            )
+        actual = sha256_file(file)
+        if actual != entry["sha256"]:
+            raise DatasetIntegrityError(
+                f"{path}: {rel} does not match its checksum (sha256 {actual[:16]}..., recorded "
+                f"{entry['sha256'][:16]}...): it was damaged after the dataset was written. "
+                f"{_REGENERATE}"
+            )
+    return True
+
+
+def _seal(folder: Path) -> dict[str, dict[str, Any]]:
+    """Fsyncs every file under ``folder`` (and the folders) and returns their sizes and hashes,
+    keyed by their path relative to ``folder.parent``."""
+    files = {}
+    for file in sorted(p for p in folder.rglob("*") if p.is_file()):
+        with open(file, "rb") as f:
+            os.fsync(f.fileno())
+        files[file.relative_to(folder.parent).as_posix()] = {
+            "bytes": file.stat().st_size,
+            "sha256": sha256_file(file),
+        }
+    for sub in sorted({folder, *(p for p in folder.rglob("*") if p.is_dir())}):
+        fsync_dir(sub)
+    return files
 
 
 def _as_path(path: Any) -> Path:
@@ -202,17 +375,33 @@ def write_demo_dataset(
     if episodes.batch_dims != 1:
         raise ValueError(f"episodes must have one batch dimension, got {episodes.batch_size}.")
     path.parent.mkdir(parents=True, exist_ok=True)
+    for pattern in (f".{path.name}.tmp-*", f".{path.name}.old-*"):
+        remove_stale_temporaries(path.parent, pattern)  # left by killed writers, an hour ago
     token = uuid.uuid4().hex[:8]
     tmp = path.parent / f".{path.name}.tmp-{token}"
     old = path.parent / f".{path.name}.old-{token}"
     try:
         tmp.mkdir()
         episodes.memmap(tmp / _DATA, copy_existing=True)  # a copy: the caller keeps its own
+        files = _seal(tmp / _DATA)
         meta = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, **metadata}
-        (tmp / _METADATA).write_text(json.dumps(meta, indent=2, sort_keys=True))
-        if path.exists():
+        meta.pop(_INTEGRITY, None)  # a caller's copy of another dataset's checksums
+        meta = json.loads(json.dumps(meta))  # what a reader gets back
+        meta[_INTEGRITY] = {"algorithm": "sha256", "files": files}
+        meta[_INTEGRITY]["metadata_sha256"] = _metadata_digest(meta)
+        with open(tmp / _METADATA, "w", encoding="utf-8") as f:  # last: marks it complete
+            f.write(json.dumps(meta, indent=2, sort_keys=True))
+            f.flush()
+            os.fsync(f.fileno())
+        fsync_dir(tmp)
+        if not path.exists():
+            os.replace(tmp, path)
+        elif exchange_paths(tmp, path):
+            pass  # one atomic swap: the old dataset is now at tmp, removed below
+        else:
             os.replace(path, old)  # move the old dataset aside, then put the new one in place
-        os.replace(tmp, path)
+            os.replace(tmp, path)
+        fsync_dir(path.parent)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
         shutil.rmtree(old, ignore_errors=True)
@@ -224,6 +413,8 @@ def find_demo_datasets(root: str | os.PathLike) -> list[Path]:
     """All dataset folders under ``root`` (searched recursively), sorted.
 
     A folder counts when its ``metadata.json`` names the torchrl_core format (any version).
+    Hidden folders (a name starting with ``.``) below ``root`` are skipped: they hold the
+    temporaries of interrupted writes, never a dataset to read.
 
     Examples:
         >>> import shutil, tempfile
@@ -238,7 +429,12 @@ def find_demo_datasets(root: str | os.PathLike) -> list[Path]:
         >>> shutil.rmtree(root)
     """
     root = Path(root)
-    return sorted(p.parent for p in root.rglob(_METADATA) if _is_demo_dataset(p.parent))
+    return sorted(
+        p.parent
+        for p in root.rglob(_METADATA)
+        if not any(part.startswith(".") for part in p.parent.relative_to(root).parts)
+        and _is_demo_dataset(p.parent)
+    )
 
 
 class DemoDataset(BaseDatasetExperienceReplay):
@@ -255,6 +451,14 @@ class DemoDataset(BaseDatasetExperienceReplay):
         batch_size: default sample size.
         sampler: a TorchRL sampler (default: uniform over steps).
         transform: a TorchRL transform applied at sample time.
+        verify: check every file against the checksums of its metadata first
+            (:func:`verify_demo_dataset`, about 0.2 s per 100 MB); ``False`` (or the environment
+            variable ``TORCHRL_CORE_SKIP_VERIFY=1``) skips it. Datasets written before checksums
+            existed load with a logged warning.
+
+    Raises:
+        FileNotFoundError, DatasetFormatError: as in :func:`read_metadata`.
+        DatasetIntegrityError: a file does not match its checksum.
 
     Examples:
         Datasets are written by :func:`~torchrl_core.data.generate_demo_dataset` (``torchrl-core
@@ -285,9 +489,12 @@ class DemoDataset(BaseDatasetExperienceReplay):
         batch_size: int | None = None,
         sampler: Sampler | None = None,
         transform: Transform | Callable | None = None,
+        verify: bool = True,
     ) -> None:
         self.root = _as_path(path)
-        self.metadata = read_metadata(self.root)
+        self.metadata = read_metadata(self.root, verify=verify)
+        if verification_enabled(verify) and not verify_demo_dataset(self.root):
+            _warn_unverified(self.root, "demo dataset", by="an older torchrl_core")
         try:
             steps = TensorDict.load_memmap(self.data_path)
         except (OSError, ValueError, KeyError, RuntimeError) as err:  # e.g. data/meta.json lost

@@ -32,6 +32,7 @@ from torchrl_core.data.dataset import (
     DEMO_KINDS,
     _episode_bounds,
     read_metadata,
+    verify_demo_dataset,
     write_demo_dataset,
 )
 from torchrl_core.data.demonstrators import DemonstratorConfig, ScriptedDemonstrator
@@ -446,6 +447,7 @@ def _check_same_settings(spec: DemoSpec, path: Path) -> None:
             f"{path} exists but was generated with other settings (differs in: "
             f"{', '.join(differ)}); pass overwrite=True (CLI: --overwrite) to regenerate it."
         )
+    verify_demo_dataset(path)  # a damaged dataset is refused, not kept
 
 
 def default_dataset_path(root: str | os.PathLike, task: str, kind: str) -> Path:

@@ -24,7 +24,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import MLP
 
-from torchrl_core._io import atomic_torch_save
+from torchrl_core._io import atomic_torch_save, verify_or_warn
 from torchrl_core.modules.encoders import PointNetEncoder, StateEncoder
 
 __all__ = [
@@ -413,9 +413,13 @@ def save_outcome_encoder(
     return path
 
 
+_RETRAIN = "Delete it and train it again (`torchrl-core train-encoder`)."
+
+
 def _read_checkpoint(path: Path, map_location: Any) -> dict[str, Any]:
     if not path.is_file():
         raise FileNotFoundError(f"no outcome-encoder checkpoint at {str(path)!r}.")
+    verify_or_warn(path, what="outcome-encoder checkpoint", fix=_RETRAIN)  # before unpickling
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # garbage raises UnpicklingError, KeyError, EOFError, RuntimeError...
@@ -432,7 +436,7 @@ def _read_checkpoint(path: Path, map_location: Any) -> dict[str, Any]:
     if version != CHECKPOINT_FORMAT_VERSION:
         raise ValueError(
             f"{str(path)!r} has format_version {version!r}; this version of torchrl_core reads "
-            f"only version {CHECKPOINT_FORMAT_VERSION}."
+            f"only version {CHECKPOINT_FORMAT_VERSION}. {_RETRAIN}"
         )
     return payload
 

@@ -32,7 +32,7 @@ import torch
 from torchrl import torchrl_logger
 from tqdm.auto import tqdm
 
-from torchrl_core._io import atomic_write_text
+from torchrl_core._io import IntegrityError, atomic_write_text, check_format
 from torchrl_core.data import DemonstratorConfig, ObservationConfig, generate_task_datasets
 from torchrl_core.envs.tasks import TASK_GROUPS, resolve_task_name
 from torchrl_core.pipeline._device import check_device_name, resolve_device
@@ -272,6 +272,33 @@ def _key(*parts: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:10]
 
 
+# A cell's result.json (older ones carry no format entry: read as version 1).
+_RESULT_FORMAT, _RESULT_FORMAT_VERSION = "torchrl_core.study_cell_result", 1
+
+
+def _read_cell_result(path: Path) -> dict[str, Any]:
+    """A cell's ``result.json``, refused with the fix when unreadable or of another version."""
+    fix = f"Delete {path} to run the cell again."
+    try:
+        record = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise IntegrityError(
+            f"study result {str(path)!r} is not valid JSON ({err}). {fix}"
+        ) from err
+    if not isinstance(record, dict) or not {"cells", "seconds"} <= set(record):
+        raise IntegrityError(f"study result {str(path)!r} lacks 'cells' / 'seconds'. {fix}")
+    if "format" in record or "format_version" in record:
+        check_format(
+            record,
+            path,
+            format=_RESULT_FORMAT,
+            version=_RESULT_FORMAT_VERSION,
+            what="study result",
+            fix=fix,
+        )
+    return record
+
+
 @dataclass
 class StudyCell:
     """One (setting, method, task(s), seed) of a study.
@@ -473,7 +500,7 @@ class _Runner:
     def _finished_cell(
         self, cell: StudyCell, result_file: Path, fingerprint: str
     ) -> list[CellResult]:
-        record = json.loads(result_file.read_text())
+        record = _read_cell_result(result_file)
         stored = record.get("fingerprint") or self._home_fingerprint(cell)
         if stored != fingerprint:
             raise ValueError(
@@ -586,6 +613,8 @@ class _Runner:
             result_file,
             json.dumps(
                 {
+                    "format": _RESULT_FORMAT,
+                    "format_version": _RESULT_FORMAT_VERSION,
                     "cell": {
                         "setting": cell.setting.name,
                         "method": cell.method,
@@ -681,7 +710,7 @@ def run_study(
     for cell in todo:
         bar.set_postfix_str(cell.folder)
         results += runner.run_cell(cell)
-        record = json.loads((out / "cells" / cell.folder / "result.json").read_text())
+        record = _read_cell_result(out / "cells" / cell.folder / "result.json")
         for stage, s in record["seconds"].items():
             seconds[stage] = seconds.get(stage, 0.0) + s
         bar.update(1)

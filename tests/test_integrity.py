@@ -1,0 +1,600 @@
+"""Atomic writes and checksums: kills during a write, damaged bytes and other format versions.
+
+1. A writer SIGKILLed mid-write (a real signal to a forked child process, no handler, no clean-up)
+   leaves the previous complete file or dataset in place, or nothing; what it left behind is
+   hidden and, if loaded by name, refused as incomplete: never read as valid.
+2. A damaged byte in each kind of artefact (dataset memmap and metadata, encoder.pt, the prototype
+   bank, policy.pt, the Stage-I and Stage-III checkpoint.pt) is refused on load with an error
+   that names the file and says what to do.
+3. A file of another format version is refused with a clear error.
+Files written before checksums existed still load, with a logged warning.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing
+import os
+import random
+import shutil
+import signal
+import time
+import zipfile
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_core import _io
+from torchrl_core._io import (
+    IntegrityError,
+    atomic_torch_save,
+    load_torch_file,
+    verify_torch_file,
+)
+from torchrl_core.data import (
+    DatasetFormatError,
+    DemoDataset,
+    ObservationConfig,
+    find_demo_datasets,
+    generate_task_datasets,
+    read_metadata,
+    write_demo_dataset,
+)
+from torchrl_core.data import dataset as dataset_module
+from torchrl_core.data.dataset import DatasetIntegrityError, verify_demo_dataset
+from torchrl_core.modules import load_outcome_encoder
+from torchrl_core.pipeline import OutcomeTrainingConfig, PolicyConfig, train_outcome_encoder
+from torchrl_core.pipeline.policy_training import PolicyTrainingConfig, load_policy, train_policy
+from torchrl_core.pipeline.study import _read_cell_result
+from torchrl_core.prototypes import GoalPrototypeBank
+
+FORK = multiprocessing.get_context("fork")
+COUNTS = {"robot": 2, "action_free": 4, "failed": 2}
+STATE = ObservationConfig(obs=("state",))
+
+
+# -- helpers ------------------------------------------------------------------------------------
+
+
+class _Records(logging.Handler):
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.messages: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.messages.append(record.getMessage())
+
+
+@pytest.fixture
+def warnings_logged():
+    handler = _Records()
+    logger = logging.getLogger("torchrl")
+    logger.addHandler(handler)
+    _io._warned_unverified.clear()
+    yield handler.messages
+    logger.removeHandler(handler)
+
+
+def _flip(path: Path, offset: int) -> None:
+    data = bytearray(path.read_bytes())
+    data[offset] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def _record_byte(path: Path, name: str | None = None) -> int:
+    """An offset in the middle of a record's data: the largest (a tensor's bytes) by default,
+    else the one whose name ends with ``name`` (``"data.pkl"``: the pickled object)."""
+    with zipfile.ZipFile(path) as archive:
+        infos = archive.infolist()
+    if name is None:
+        info = max(infos, key=lambda i: i.file_size)
+    else:
+        (info,) = [i for i in infos if i.filename.endswith(name)]
+    raw = path.read_bytes()
+    h = info.header_offset
+    name_len = int.from_bytes(raw[h + 26 : h + 28], "little")
+    extra_len = int.from_bytes(raw[h + 28 : h + 30], "little")
+    return h + 30 + name_len + extra_len + info.file_size // 2
+
+
+def _stage1_cfg(demos: Path, out: Path, **kw) -> OutcomeTrainingConfig:
+    base = dict(
+        data=[str(demos)],
+        out=str(out),
+        obs_key="state",
+        preset="state",
+        batch_size=8,
+        num_negatives=4,
+        max_steps=4,
+        checkpoint_every=2,
+        eval_fraction=0.0,
+        logger="",
+    )
+    return OutcomeTrainingConfig(**(base | kw))
+
+
+def _stage3_cfg(demos: Path, out: Path, **kw) -> PolicyTrainingConfig:
+    policy = PolicyConfig(
+        backbone="dp3",
+        goal="none",
+        obs="state",
+        horizon=8,
+        n_action_steps=4,
+        overrides={"down_dims": (16, 32)},
+    )
+    base = dict(
+        data=[str(demos)],
+        out=str(out),
+        policy=policy,
+        epochs=1,
+        batch_size=16,
+        warmup_steps=1,
+        eval_every=0,
+        checkpoint_every=1,
+        logger="",
+    )
+    return PolicyTrainingConfig(**(base | kw))
+
+
+@pytest.fixture(scope="module")
+def artefacts(tmp_path_factory):
+    """One of each artefact, written by the real pipeline (tiny, state observations)."""
+    root = tmp_path_factory.mktemp("integrity")
+    demos = root / "demos"
+    generate_task_datasets("reach", demos, COUNTS, observation=STATE, progress=False)
+    stage1 = train_outcome_encoder(_stage1_cfg(demos, root / "stage1"), progress=False)
+    encoder, _, _ = load_outcome_encoder(stage1.encoder_path)
+    bank = GoalPrototypeBank.build(encoder, demos, obs_key="state", num_clusters=2, top_k=1)
+    bank.save(root / "prototypes.pt")
+    stage3 = train_policy(_stage3_cfg(demos, root / "stage3"), progress=False)
+    return {
+        "root": root,
+        "demos": demos,
+        "dataset": demos / "reach-v3" / "robot",
+        "encoder": stage1.encoder_path,
+        "stage1": root / "stage1",
+        "prototypes": root / "prototypes.pt",
+        "stage3": root / "stage3",
+        "policy": stage3.policy_path,
+    }
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    if src.is_dir():
+        shutil.copytree(src, dst)
+    else:
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(src, dst)
+    return dst
+
+
+# -- 1. kills during a write --------------------------------------------------------------------
+
+
+def _wait_for(condition, proc, what: str, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if not proc.is_alive():
+            pytest.fail(f"the writer ended (exit code {proc.exitcode}) before {what}")
+        if time.monotonic() > deadline:
+            pytest.fail(f"the writer never reached {what}")
+        time.sleep(0.005)
+
+
+def _kill(proc) -> None:
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.join(30)
+    assert proc.exitcode == -signal.SIGKILL
+
+
+def _slow_checkpoint_writer(path: str) -> None:
+    """Child: one complete checkpoint, then a second one written slowly (killed meanwhile)."""
+    import io
+
+    n = 1 << 21  # 8 MB of float32
+    atomic_torch_save(
+        {"format": "demo", "format_version": 1, "gen": 1, "w": torch.full((n,), 1.0)}, path
+    )
+    real_save = torch.save
+
+    def slow_save(obj, f, *args, **kwargs):  # a slow disk: 64 KiB every 5 ms
+        buffer = io.BytesIO()
+        real_save(obj, buffer, *args, **kwargs)
+        data = buffer.getvalue()
+        for i in range(0, len(data), 1 << 16):
+            f.write(data[i : i + (1 << 16)])
+            f.flush()
+            time.sleep(0.005)
+
+    torch.save = slow_save
+    atomic_torch_save(
+        {"format": "demo", "format_version": 1, "gen": 2, "w": torch.full((n,), 2.0)}, path
+    )
+    os._exit(0)  # not reached when killed
+
+
+def test_kill_during_checkpoint_write_keeps_the_previous_one(tmp_path, warnings_logged):
+    path = tmp_path / "checkpoint.pt"
+    proc = FORK.Process(target=_slow_checkpoint_writer, args=(str(path),))
+    proc.start()
+
+    def half_written():
+        temps = list(tmp_path.glob(".checkpoint.pt.*.tmp"))
+        return path.is_file() and temps and temps[0].stat().st_size > 2_000_000
+
+    _wait_for(half_written, proc, "the middle of the second write")
+    _kill(proc)
+    # the target is the first checkpoint, complete and verified
+    state = load_torch_file(path, format="demo", version=1)
+    assert state["gen"] == 1 and bool((state["w"] == 1.0).all())
+    assert not warnings_logged
+    # the half-written temporary is hidden, and refused if loaded by name
+    (temp,) = tmp_path.glob(".checkpoint.pt.*.tmp")
+    with pytest.raises(IntegrityError, match="incomplete or corrupt") as err:
+        load_torch_file(temp, what="Stage-III checkpoint", fix="Start this run again.")
+    assert str(temp) in str(err.value) and str(err.value).endswith("Start this run again.")
+    # the next write removes it once it is stale (an hour untouched), never a fresh one
+    atomic_torch_save({"gen": 3}, path)
+    assert temp.exists()
+    os.utime(temp, (0, 0))
+    atomic_torch_save({"gen": 4}, path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]
+
+
+def _looping_writer(path: str) -> None:
+    """Child: writes checkpoints generation after generation until killed."""
+    gen = 0
+    while True:
+        gen += 1
+        payload = {"gen": gen, "w": torch.full((1 << 19,), float(gen))}  # 2 MB
+        atomic_torch_save(payload, path)
+
+
+def test_kill_at_random_moments_never_leaves_garbage(tmp_path):
+    path = tmp_path / "state.pt"
+    rng = random.Random(0)
+    for attempt in range(4):
+        proc = FORK.Process(target=_looping_writer, args=(str(path),))
+        proc.start()
+        _wait_for(path.is_file, proc, "its first checkpoint")
+        time.sleep(rng.uniform(0.0, 0.3))
+        _kill(proc)
+        state = load_torch_file(path)  # verified: a complete generation, never a mix
+        assert verify_torch_file(path)
+        assert bool((state["w"] == float(state["gen"])).all()), attempt
+        for temp in tmp_path.glob(".state.pt.*.tmp"):
+            # hidden and never read by name; if complete, it holds a complete generation too
+            try:
+                complete = verify_torch_file(temp)
+            except IntegrityError:
+                complete = False  # cut short by the kill
+            if complete:
+                newer = load_torch_file(temp)
+                assert bool((newer["w"] == float(newer["gen"])).all())
+            temp.unlink()
+
+
+def _slow_dataset_writer(path: str, stage: str, first: bool) -> None:
+    """Child: a complete dataset (unless ``first``), then a replacement killed at ``stage``."""
+    steps = lambda value: TensorDict(  # noqa: E731
+        {"state": torch.full((2048, 64), value), "episode": torch.zeros(2048, dtype=torch.long)},
+        [2048],
+    )
+    meta = {"task": "reach-v3", "kind": "robot", "num_episodes": 1}
+    if not first:
+        write_demo_dataset(path, steps(1.0), meta | {"gen": 1})
+
+    def stall(*args, **kwargs):
+        open(os.path.join(os.path.dirname(path), "stalled"), "w").close()
+        time.sleep(60)
+
+    if stage == "data":  # the data files are written, their checksums not yet
+        dataset_module._seal = lambda folder: stall()
+    else:  # the new dataset is complete in its hidden folder, not yet in place
+        real_fsync_dir = dataset_module.fsync_dir
+
+        def fsync_then_stall(folder):
+            real_fsync_dir(folder)
+            if ".tmp-" in str(folder) and os.path.isfile(os.path.join(folder, "metadata.json")):
+                stall()
+
+        dataset_module.fsync_dir = fsync_then_stall
+    write_demo_dataset(path, steps(2.0), meta | {"gen": 2}, overwrite=True)
+    os._exit(0)
+
+
+@pytest.mark.parametrize(
+    "stage, first", [("data", False), ("swap", False), ("data", True)], ids=["data", "swap", "new"]
+)
+def test_kill_during_dataset_write(tmp_path, stage, first):
+    root = tmp_path / "demos"
+    path = root / "reach-v3" / "robot"
+    proc = FORK.Process(target=_slow_dataset_writer, args=(str(path), stage, first))
+    proc.start()
+    _wait_for((path.parent / "stalled").is_file, proc, f"the {stage} stage")
+    _kill(proc)
+    (path.parent / "stalled").unlink()
+    left = [p.name for p in path.parent.iterdir() if p.name.startswith(".robot.tmp-")]
+    assert len(left) == 1  # the killed writer's hidden folder
+    if stage == "swap":  # complete in there, but hidden: no scan reads it
+        assert (path.parent / left[0] / "metadata.json").is_file()
+    if first:  # nothing was in place: a clear error, no dataset found
+        with pytest.raises(FileNotFoundError, match="interrupted write left .robot.tmp-"):
+            DemoDataset(path)
+        assert find_demo_datasets(root) == []
+    else:  # the previous dataset, complete and verified
+        ds = DemoDataset(path)
+        assert ds.metadata["gen"] == 1 and bool((ds.data["state"] == 1.0).all())
+        assert verify_demo_dataset(path)
+        assert find_demo_datasets(root) == [path]
+    # the next write of the same dataset removes the killed writer's folder once it is stale
+    os.utime(path.parent / left[0], (0, 0))
+    steps = TensorDict({"state": torch.zeros(4, 2), "episode": torch.zeros(4)}, [4])
+    write_demo_dataset(path, steps, {"kind": "robot"}, overwrite=True)
+    assert sorted(p.name for p in path.parent.iterdir()) == ["robot"]
+
+
+# -- 2. a damaged byte in each artefact ---------------------------------------------------------
+
+
+def test_damaged_dataset_files_are_refused(artefacts, tmp_path):
+    path = _copy(artefacts["dataset"], tmp_path / "robot")
+    assert verify_demo_dataset(path)
+    memmap = path / "data" / "state.memmap"
+    _flip(memmap, memmap.stat().st_size // 2)
+    with pytest.raises(
+        DatasetIntegrityError, match="state.memmap does not match its checksum"
+    ) as err:
+        DemoDataset(path)
+    assert str(path) in str(err.value) and "--overwrite" in str(err.value)
+    assert isinstance(err.value, DatasetFormatError) and isinstance(err.value, IntegrityError)
+    DemoDataset(path, verify=False)  # skipping the check is possible, explicitly
+    # truncated, missing
+    path = _copy(artefacts["dataset"], tmp_path / "truncated")
+    with open(path / "data" / "next" / "state.memmap", "r+b") as f:
+        f.truncate(10)
+    with pytest.raises(DatasetIntegrityError, match=r"next/state.memmap has 10 bytes"):
+        DemoDataset(path)
+    path = _copy(artefacts["dataset"], tmp_path / "missing")
+    (path / "data" / "meta.json").unlink()
+    with pytest.raises(DatasetIntegrityError, match="meta.json is missing"):
+        DemoDataset(path)
+
+
+def test_damaged_dataset_metadata_is_refused(artefacts, tmp_path):
+    path = _copy(artefacts["dataset"], tmp_path / "robot")
+    text = (path / "metadata.json").read_text()
+    meta = json.loads(text)
+    lengths = json.dumps(meta["episode_lengths"][0])
+    # one damaged digit in the episode boundaries: still valid JSON, wrong content
+    edited = text.replace(f"{lengths},", f"{int(lengths) + 1},", 1)
+    assert edited != text
+    (path / "metadata.json").write_text(edited)
+    with pytest.raises(DatasetIntegrityError, match="metadata.json does not match its checksum"):
+        read_metadata(path)
+    with pytest.raises(DatasetIntegrityError):
+        DemoDataset(path)
+    # a resumed generation refuses to keep it
+    demos = _copy(artefacts["demos"], tmp_path / "demos")
+    _flip(demos / "reach-v3" / "failed" / "data" / "state.memmap", 5)
+    with pytest.raises(DatasetIntegrityError, match="Regenerate it"):
+        generate_task_datasets(
+            "reach", demos, COUNTS, observation=STATE, progress=False, resume=True
+        )
+
+
+@pytest.mark.parametrize("kind", ["encoder", "prototypes", "policy"])
+def test_damaged_model_files_are_refused(artefacts, tmp_path, kind):
+    load = {
+        "encoder": load_outcome_encoder,
+        "prototypes": GoalPrototypeBank.load,
+        "policy": load_policy,
+    }[kind]
+    fix = {
+        "encoder": "train-encoder",
+        "prototypes": "build-prototypes",
+        "policy": "train-policy",
+    }[kind]
+    path = _copy(artefacts[kind], tmp_path / artefacts[kind].name)
+    load(path)  # intact: fine
+    for offset in (_record_byte(path), _record_byte(path, "data.pkl")):  # a tensor; the pickle
+        damaged = _copy(path, tmp_path / f"damaged-{offset}.pt")
+        _flip(damaged, offset)
+        with pytest.raises(IntegrityError, match="does not match its checksum") as err:
+            load(damaged)
+        assert str(damaged) in str(err.value) and fix in str(err.value)
+    # cut short (a copy that stopped halfway)
+    cut = tmp_path / "cut.pt"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(IntegrityError, match="incomplete or corrupt"):
+        load(cut)
+
+
+def _tensor_data_ranges(path: Path) -> list[range]:
+    raw = path.read_bytes()
+    ranges = []
+    with zipfile.ZipFile(path) as archive:
+        for info in archive.infolist():
+            if "/data/" in info.filename:
+                h = info.header_offset
+                start = h + 30 + int.from_bytes(raw[h + 26 : h + 28], "little")
+                start += int.from_bytes(raw[h + 28 : h + 30], "little")
+                ranges.append(range(start, start + info.file_size))
+    return ranges
+
+
+@pytest.mark.parametrize(
+    "kind", ["prototypes", "encoder", pytest.param("encoder-full", marks=pytest.mark.slow)]
+)
+def test_every_damaged_byte_is_refused(artefacts, tmp_path, kind):
+    """One damaged byte: for the prototype bank (2 KB) every position outside the tensors' data
+    (record headers, the pickled object, the zip directory, the end record, the checksum) and
+    200 random ones inside it; for the (600 KB) encoder 300 random positions of each kind (with
+    ``-m slow``: every position outside the tensors' data and 1000 inside). Each is refused with
+    an IntegrityError, before anything is unpickled."""
+    load = GoalPrototypeBank.load if kind == "prototypes" else load_outcome_encoder
+    source = artefacts[kind.removesuffix("-full")]
+    original = source.read_bytes()
+    inside = [o for r in _tensor_data_ranges(source) for o in r]
+    structural = sorted(set(range(len(original))) - set(inside))
+    rng = random.Random(0)
+    if kind == "encoder":
+        structural = sorted(rng.sample(structural, 300))
+    n_inside = {"prototypes": 200, "encoder": 300, "encoder-full": 1000}[kind]
+    offsets = structural + rng.sample(inside, min(n_inside, len(inside)))
+    damaged = tmp_path / source.name
+    accepted = []
+    for offset in offsets:
+        data = bytearray(original)
+        data[offset] ^= 0xFF
+        damaged.write_bytes(bytes(data))
+        try:
+            load(damaged)
+        except IntegrityError:
+            continue
+        accepted.append(offset)
+    assert not accepted, f"damaged bytes not refused at offsets {accepted[:20]}"
+    assert len(structural) >= 300
+
+
+def test_damaged_checkpoints_stop_a_resume(artefacts, tmp_path):
+    demos = artefacts["demos"]
+    for stage, train, cfg in (
+        ("Stage-I", train_outcome_encoder, _stage1_cfg),
+        ("Stage-III", train_policy, _stage3_cfg),
+    ):
+        run = _copy(artefacts["stage1" if stage == "Stage-I" else "stage3"], tmp_path / stage)
+        checkpoint = run / "checkpoint.pt"
+        _flip(checkpoint, _record_byte(checkpoint))
+        with pytest.raises(IntegrityError, match=f"{stage} checkpoint .* does not match") as err:
+            train(cfg(demos, run), resume=True, progress=False)
+        assert str(checkpoint) in str(err.value) and "--overwrite" in str(err.value)
+
+
+def test_study_results_are_refused_when_unreadable(tmp_path):
+    path = tmp_path / "result.json"
+    path.write_text('{"cells": [], "seconds": {"stage3": 1.0}, "fin')  # cut short
+    with pytest.raises(IntegrityError, match="not valid JSON.*Delete .*result.json"):
+        _read_cell_result(path)
+    path.write_text(json.dumps({"cells": []}))
+    with pytest.raises(IntegrityError, match="lacks 'cells' / 'seconds'"):
+        _read_cell_result(path)
+    legacy = {"cells": [], "seconds": {}}  # written before results carried a format
+    path.write_text(json.dumps(legacy))
+    assert _read_cell_result(path) == legacy
+
+
+# -- 3. other format versions -------------------------------------------------------------------
+
+
+def test_other_format_versions_are_refused(artefacts, tmp_path):
+    # torch files re-written with a valid checksum but another version
+    for kind, load, match in (
+        ("encoder", load_outcome_encoder, "format_version 2.*train-encoder"),
+        ("prototypes", GoalPrototypeBank.load, "format_version 2.*build-prototypes"),
+        ("policy", load_policy, "format version 2.*train-policy"),
+    ):
+        payload = torch.load(artefacts[kind], weights_only=False)
+        future = atomic_torch_save({**payload, "format_version": 2}, tmp_path / f"{kind}.pt")
+        assert verify_torch_file(future)
+        with pytest.raises(ValueError, match=match):
+            load(future)
+    for stage, train, cfg in (
+        ("Stage-I", train_outcome_encoder, _stage1_cfg),
+        ("Stage-III", train_policy, _stage3_cfg),
+    ):
+        run = _copy(artefacts["stage1" if stage == "Stage-I" else "stage3"], tmp_path / stage)
+        state = torch.load(run / "checkpoint.pt", weights_only=False)
+        assert state["format_version"] == 1
+        atomic_torch_save({**state, "format_version": 2}, run / "checkpoint.pt")
+        with pytest.raises(IntegrityError, match="format_version 2; this torchrl_core reads"):
+            train(cfg(artefacts["demos"], run), resume=True, progress=False)
+    # a dataset
+    path = _copy(artefacts["dataset"], tmp_path / "robot")
+    meta = json.loads((path / "metadata.json").read_text())
+    (path / "metadata.json").write_text(json.dumps(meta | {"format_version": 2}))
+    with pytest.raises(DatasetFormatError, match="format version 2.*--overwrite"):
+        DemoDataset(path)
+    # a study result
+    result = tmp_path / "result.json"
+    result.write_text(
+        json.dumps(
+            {
+                "format": "torchrl_core.study_cell_result",
+                "format_version": 2,
+                "cells": [],
+                "seconds": {},
+            }
+        )
+    )
+    with pytest.raises(IntegrityError, match="format_version 2.*Delete"):
+        _read_cell_result(result)
+
+
+# -- files written before checksums existed -----------------------------------------------------
+
+
+def test_files_without_checksums_still_load(artefacts, tmp_path, warnings_logged):
+    # torch files saved by a plain torch.save (what older torchrl_core wrote)
+    for kind, load in (
+        ("encoder", load_outcome_encoder),
+        ("prototypes", GoalPrototypeBank.load),
+        ("policy", load_policy),
+    ):
+        legacy = tmp_path / f"{kind}.pt"
+        torch.save(torch.load(artefacts[kind], weights_only=False), legacy)
+        assert not verify_torch_file(legacy)
+        load(legacy)
+    assert sum("carries no checksum" in m for m in warnings_logged) == 3
+    # a dataset without its "integrity" entry
+    path = _copy(artefacts["dataset"], tmp_path / "robot")
+    meta = json.loads((path / "metadata.json").read_text())
+    del meta["integrity"]
+    (path / "metadata.json").write_text(json.dumps(meta))
+    assert not verify_demo_dataset(path)
+    assert DemoDataset(path).num_episodes == meta["num_episodes"]
+    assert any("demo dataset" in m and "no checksum" in m for m in warnings_logged)
+    # a Stage-I checkpoint with neither format nor checksum resumes
+    run = _copy(artefacts["stage1"], tmp_path / "stage1")
+    state = torch.load(run / "checkpoint.pt", weights_only=False)
+    del state["format"], state["format_version"]
+    state["config"]["out"] = str(run)  # the copy resumes in its own folder
+    torch.save(state, run / "checkpoint.pt")
+    resumed = train_outcome_encoder(
+        _stage1_cfg(artefacts["demos"], run, max_steps=6), resume=True, progress=False
+    )
+    assert resumed.steps == 6
+    assert any("carries no format version" in m for m in warnings_logged)
+
+
+def test_checksum_is_invisible_to_plain_torch_load(artefacts):
+    state = torch.load(artefacts["encoder"], weights_only=True)
+    assert set(state) == {
+        "format",
+        "format_version",
+        "config",
+        "state_dict",
+        "fingerprint",
+        "extra",
+    }
+    assert torch.load(artefacts["policy"], weights_only=False, mmap=True)["format_version"] == 1
+
+
+def test_scans_skip_hidden_folders(tmp_path):
+    steps = TensorDict({"state": torch.zeros(3, 2), "episode": torch.zeros(3)}, [3])
+    real = write_demo_dataset(tmp_path / "reach-v3" / "robot", steps, {"kind": "robot"})
+    shutil.copytree(real, tmp_path / "reach-v3" / ".robot.tmp-0123abcd")  # a killed writer's
+    assert find_demo_datasets(tmp_path) == [real]
+
+
+def test_skip_verification_by_environment(artefacts, tmp_path, monkeypatch):
+    path = _copy(artefacts["dataset"], tmp_path / "robot")
+    _flip(path / "data" / "state.memmap", 0)
+    monkeypatch.setenv(_io.SKIP_VERIFY_ENV, "1")
+    DemoDataset(path)  # unchecked, on request
+    monkeypatch.delenv(_io.SKIP_VERIFY_ENV)
+    with pytest.raises(DatasetIntegrityError):
+        DemoDataset(path)
