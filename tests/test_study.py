@@ -119,6 +119,11 @@ def test_study_end_to_end_resume_and_kill(tmp_path, monkeypatch):
     assert first[0].stat().st_mtime_ns == mtime
     with pytest.raises(ValueError, match="not in the study"):
         run_study(cfg, out, progress=False, only_methods=["dp3"])
+    # a report of the finished cells alone runs nothing
+    (out / "cells" / "default" / "mp1+core" / "reach-v3" / "seed0" / "result.json").unlink()
+    partial = run_study(cfg, out, progress=False, finished_only=True)
+    assert [c.method for c in partial["cells"]] == ["mp1"] and partial["total"] == 2
+    assert first[0].stat().st_mtime_ns == mtime
     with pytest.raises(ValueError, match="another config"):
         run_study(StudyConfig(**(TINY | {"seeds": [1]})), out, progress=False)
 

@@ -625,6 +625,11 @@ def _add_study(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=None, help="study folder (default: runs/<config name>)")
     p.add_argument("--max-cells", type=int, default=None, help="stop after this many cells")
     p.add_argument("--only", nargs="+", default=None, help="run only these methods' cells")
+    p.add_argument(
+        "--finished-only",
+        action="store_true",
+        help="run nothing: report the cells already finished (e.g. while others still run)",
+    )
     _add_device(p, None, "overrides the config's 'device'; a study may resume on another one")
     p.add_argument(
         "--executor",
@@ -704,6 +709,7 @@ def _cmd_study(args: argparse.Namespace) -> int:
         max_cells=args.max_cells,
         only_methods=args.only,
         executor=executor,
+        finished_only=args.finished_only,
     )
     _print_study(result)
     return 0

@@ -641,6 +641,7 @@ def run_study(
     max_cells: int | None = None,
     only_methods: list[str] | None = None,
     executor: Any | None = None,
+    finished_only: bool = False,
 ) -> dict[str, Any]:
     """Runs (or resumes) every cell of ``cfg`` under ``out`` and writes the report.
 
@@ -657,6 +658,8 @@ def run_study(
         max_cells: stop after this many cells (the finished ones count); ``None``: all.
         only_methods: run only the cells of these methods (the report covers the cells run or
             already finished among them); the config, hence resuming, is unaffected.
+        finished_only: run nothing: the report covers the cells already finished (e.g. while
+            other processes or cluster jobs still run the rest).
         executor: ``None`` (default): the cells run one after the other in this process.
             Otherwise an object with ``submit(fn, *args)`` returning a job with ``result()``
             (a :mod:`concurrent.futures` executor, a submitit executor for Slurm:
@@ -701,6 +704,9 @@ def run_study(
             raise ValueError(f"methods {sorted(unknown)} are not in the study's {cfg.methods}.")
         cells = [c for c in cells if c.method in only_methods]
     todo = cells if max_cells is None else cells[:max_cells]
+    if finished_only:
+        todo = [c for c in todo if (out / "cells" / c.folder / "result.json").is_file()]
+        executor = None
     results: list[CellResult] = []
     seconds: dict[str, float] = {}
     start = time.perf_counter()
