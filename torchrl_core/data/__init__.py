@@ -8,9 +8,11 @@ from torchrl_core.data.dataset import (
     FORMAT_NAME,
     FORMAT_VERSION,
     DatasetFormatError,
+    DatasetIntegrityError,
     DemoDataset,
     find_demo_datasets,
     read_metadata,
+    verify_demo_dataset,
     write_demo_dataset,
 )
 from torchrl_core.data.demonstrators import DEMONSTRATORS, DemonstratorConfig, ScriptedDemonstrator
@@ -51,6 +53,8 @@ __all__ = [
     "FORMAT_VERSION",
     "SEED_OFFSETS",
     "DatasetFormatError",
+    "DatasetIntegrityError",
+    "verify_demo_dataset",
     "DemoDataset",
     "DemoSpec",
     "DemonstratorConfig",
