@@ -388,11 +388,16 @@ def ddp_run(tmp_path_factory):
 def test_two_gloo_replicas_stay_identical_and_match_one_process(ddp_run):
     rank0, rank1 = ddp_run["tensors"]
     undo = _row_seeded_losses()
+    # the ranks ran with one thread each; bitwise equality needs the same here, since CPU
+    # kernels split their reductions by thread count (CI's pytest runs with two)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
     try:
         emulated = {run: _emulated_ddp_steps(*run) for run in RUNS}
         # the first loss does not depend on the optimiser: one single-process run per backbone
         single = {run: _train_steps(DistributedContext(), *run) for run in RUNS if run[1] == "sgd"}
     finally:
+        torch.set_num_threads(threads)
         for module, value in undo:
             module.torch = value
     for run in RUNS:

@@ -1,6 +1,6 @@
 """Atomic writes and checksums: kills during a write, damaged bytes and other format versions.
 
-1. A writer SIGKILLed mid-write (a real signal to a forked child process, no handler, no clean-up)
+1. A writer SIGKILLed mid-write (a real signal to a child process, no handler, no clean-up)
    leaves the previous complete file or dataset in place, or nothing; what it left behind is
    hidden and, if loaded by name, refused as incomplete: never read as valid.
 2. A damaged byte in each kind of artefact (dataset memmap and metadata, encoder.pt, the prototype
@@ -51,7 +51,9 @@ from torchrl_core.pipeline.policy_training import PolicyTrainingConfig, load_pol
 from torchrl_core.pipeline.study import _read_cell_result
 from torchrl_core.prototypes import GoalPrototypeBank
 
-FORK = multiprocessing.get_context("fork")
+# spawn, not fork: a forked child of a process whose OpenMP pool has run (any earlier test with
+# more than one torch thread) can hang in its first parallel op
+FORK = multiprocessing.get_context("spawn")
 COUNTS = {"robot": 2, "action_free": 4, "failed": 2}
 STATE = ObservationConfig(obs=("state",))
 
@@ -174,7 +176,7 @@ def _copy(src: Path, dst: Path) -> Path:
 # -- 1. kills during a write --------------------------------------------------------------------
 
 
-def _wait_for(condition, proc, what: str, timeout: float = 60.0) -> None:
+def _wait_for(condition, proc, what: str, timeout: float = 300.0) -> None:
     deadline = time.monotonic() + timeout
     while not condition():
         if not proc.is_alive():
