@@ -477,6 +477,7 @@ def evaluate_policy_ray(
     progress: bool = False,
     max_retries: int = 2,
     ray_init_kwargs: dict[str, Any] | None = None,
+    ray_actor_options: dict[str, Any] | None = None,
 ) -> EvaluationResult:
     """:func:`evaluate_policy` with its rounds spread over ``workers`` Ray actors.
 
@@ -501,6 +502,9 @@ def evaluate_policy_ray(
     Keyword Args:
         workers: Ray actors (one CPU each).
         ray_init_kwargs: arguments of ``ray.init`` when no Ray runtime is running yet.
+        ray_actor_options: resources of each actor for ``ray.remote`` (default
+            ``{"num_cpus": 1}``); e.g. ``{"num_gpus": 0.5}`` for a policy on the GPU (an actor
+            without GPUs sees none).
 
     Raises:
         ImportError: Ray is not installed (the message says how to install it).
@@ -529,7 +533,7 @@ def evaluate_policy_ray(
         ray.init(
             **{"include_dashboard": False, "logging_level": "WARNING", **(ray_init_kwargs or {})}
         )
-    remote_worker = ray.remote(num_cpus=1)(_RoundWorker)
+    remote_worker = ray.remote(**{"num_cpus": 1, **(ray_actor_options or {})})(_RoundWorker)
     settings = {
         "exploration": exploration,
         "max_steps": max_steps,
