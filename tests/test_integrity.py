@@ -29,10 +29,12 @@ from tensordict import TensorDict
 
 from torchrl_core import _io
 from torchrl_core._io import (
+    SKIP_VERIFY_ENV,
     IntegrityError,
     atomic_torch_save,
     load_torch_file,
     verify_torch_file,
+    with_json_checksum,
 )
 from torchrl_core.data import (
     DatasetFormatError,
@@ -487,6 +489,25 @@ def test_study_results_are_refused_when_unreadable(tmp_path):
     legacy = {"cells": [], "seconds": {}}  # written before results carried a format
     path.write_text(json.dumps(legacy))
     assert _read_cell_result(path) == legacy
+
+
+def test_study_results_that_were_edited_are_refused(tmp_path, monkeypatch):
+    cell = {"task": "reach-v3", "method": "mp1", "seed": 0, "evaluations": []}
+    record = with_json_checksum(
+        {"cells": [cell | {"final": {"successes": 41, "episodes": 100}}], "seconds": {"x": 1.5}}
+    )
+    path = tmp_path / "result.json"
+    path.write_text(json.dumps(record, indent=2))
+    assert _read_cell_result(path) == record
+    path.write_text(json.dumps(record))  # re-formatted, same content: still valid
+    assert _read_cell_result(path) == record
+    edited = json.loads(json.dumps(record))
+    edited["cells"][0]["final"]["successes"] = 91  # a success rate changed by hand
+    path.write_text(json.dumps(edited, indent=2))
+    with pytest.raises(IntegrityError, match="fails its checksum.*Delete .*result.json"):
+        _read_cell_result(path)
+    monkeypatch.setenv(SKIP_VERIFY_ENV, "1")
+    assert _read_cell_result(path) == edited
 
 
 # -- 3. other format versions -------------------------------------------------------------------

@@ -25,6 +25,11 @@ Files without a checksum
     that path if the damage erases the checksum's name from the archive's comment and leaves
     the comment unreadable, which one damaged byte cannot do.
 
+JSON records (a study cell's ``result.json``)
+    :func:`with_json_checksum` adds ``"sha256"``: the SHA-256 of the record's canonical JSON (keys
+    sorted, no whitespace) without that entry, so any edit of a value is refused by
+    :func:`verify_json_checksum`, while re-indenting the file is not an error.
+
 Skipping verification
     Verification reads each file once (SHA-256: about 0.2 s per 100 MB on one core). Set the
     environment variable ``TORCHRL_CORE_SKIP_VERIFY=1`` to skip it everywhere (format versions
@@ -63,8 +68,11 @@ __all__ = [
     "remove_stale_temporaries",
     "sha256_file",
     "verification_enabled",
+    "json_checksum",
+    "verify_json_checksum",
     "verify_or_warn",
     "verify_torch_file",
+    "with_json_checksum",
 ]
 
 CHECKSUM_KEY = "torchrl_core_checksum"
@@ -615,6 +623,62 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
         raise
     fsync_dir(path.parent)
     return path
+
+
+def json_checksum(record: Mapping[str, Any]) -> str:
+    """The SHA-256 of ``record``'s canonical JSON (sorted keys, compact), its ``"sha256"`` left out.
+
+    Examples:
+        >>> json_checksum({"b": 1, "a": [1.5]}) == json_checksum({"a": [1.5], "b": 1, "sha256": "x"})
+        True
+    """
+    body = {k: v for k, v in record.items() if k != "sha256"}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def with_json_checksum(record: Mapping[str, Any]) -> dict[str, Any]:
+    """``record`` with its ``"sha256"`` (see :func:`json_checksum`), ready for :func:`json.dumps`.
+
+    Examples:
+        >>> record = with_json_checksum({"cells": [], "seconds": {}})
+        >>> verify_json_checksum(record, "result.json", what="study result")
+        True
+    """
+    return {**record, "sha256": json_checksum(record)}
+
+
+def verify_json_checksum(
+    record: Mapping[str, Any], path: str | os.PathLike, *, what: str, fix: str = ""
+) -> bool:
+    """Checks a loaded JSON record's ``"sha256"``; a record without one loads with a warning.
+
+    Returns:
+        ``True`` when verified; ``False`` when the record carries no checksum (older files) or
+        verification is off (``TORCHRL_CORE_SKIP_VERIFY=1``).
+
+    Raises:
+        IntegrityError: the record was changed after it was written.
+
+    Examples:
+        >>> record = with_json_checksum({"successes": 3})
+        >>> record["successes"] = 30
+        >>> verify_json_checksum(record, "result.json", what="study result", fix="Delete it.")
+        Traceback (most recent call last):
+        ...
+        torchrl_core._io.IntegrityError: study result 'result.json' fails its checksum (it was changed or damaged after it was written). Delete it.
+    """
+    path = Path(path)
+    if "sha256" not in record:
+        _warn_unverified(path, what, by="an older torchrl_core")
+        return False
+    if not verification_enabled():
+        return False
+    if record["sha256"] != json_checksum(record):
+        raise _problem(
+            path, what, "fails its checksum (it was changed or damaged after it was written)", fix
+        )
+    return True
 
 
 # -- folders ------------------------------------------------------------------------------------

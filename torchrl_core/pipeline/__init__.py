@@ -3,7 +3,14 @@ success-rate evaluation, the evaluation protocols and the study runner."""
 
 from __future__ import annotations
 
-from torchrl_core.pipeline.evaluation import EvaluationResult, evaluate_policy
+from torchrl_core.pipeline.evaluation import (
+    EVAL_BACKENDS,
+    EvaluationResult,
+    check_eval_backend,
+    evaluate_policy,
+    evaluate_policy_ray,
+    evaluate_with_backend,
+)
 from torchrl_core.pipeline.outcome_diagnostics import (
     embed_frames,
     evaluate_outcome_encoder,
@@ -87,8 +94,12 @@ __all__ = [
     "load_policy",
     "train_policy",
     # evaluation and protocols
+    "EVAL_BACKENDS",
     "EvaluationResult",
+    "check_eval_backend",
     "evaluate_policy",
+    "evaluate_policy_ray",
+    "evaluate_with_backend",
     "DIFFICULTY_GROUPS",
     "PROTOCOLS",
     "CellResult",
