@@ -13,6 +13,13 @@ needs two processes and writes what each rank saw; the tests below read it:
 * ``train_policy`` under DDP (MP1, state observations, real random streams): a run cut after its
   first step and resumed ends bitwise equal to an uninterrupted one; rank 0 alone writes; the
   CLI with a periodic evaluation (rank 0 evaluates, both ranks return its evaluations);
+* Stage I: a few steps of a tiny outcome encoder's loss (``OutcomeTrainingStep``: the
+  terminal InfoNCE over all-gathered embeddings, the heads' losses on each slice) on fixed
+  random batches: both ranks end bitwise equal, and equal (to float32 rounding) to one process
+  on the global batch (no random draws in Stage I's loss, so no row seeding is needed);
+  ``train_outcome_encoder`` under DDP on tiny state demos: equal to one process, a cut and
+  resumed run bitwise equal to an uninterrupted one, rank 0 alone writes; the CLI
+  ``train-encoder``;
 * the collectives: consensus, errors raised on rank 0 reach every rank, diverged replicas are
   detected.
 """
@@ -35,10 +42,12 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_core.modules import ObsActionNormalizer, make_ema
-from torchrl_core.pipeline import PolicyConfig, build_policy
+from torchrl_core.modules import ObsActionNormalizer, encoder_preset, make_ema
+from torchrl_core.objectives import OutcomeRepresentationLoss
+from torchrl_core.pipeline import OutcomeTrainingConfig, PolicyConfig, build_policy
 from torchrl_core.pipeline.distributed import (
     DistributedContext,
+    OutcomeTrainingStep,
     TrainingStep,
     init_distributed,
     launched_by_torchrun,
@@ -55,6 +64,9 @@ SGD_LR = 0.05
 RUNS = [(b, o) for b in ("dp3", "mp1") for o in ("adamw", "sgd")]
 TASK = "reach"
 TORCHRUN_TIMEOUT_S = 600
+S1_DIM, S1_NEG, S1_K = 6, 3, 2  # Stage I: state size, negatives per anchor, step frames per row
+S1_ENCODER = {"hidden_dims": [32], "feature_dim": 32, "embed_dim": 16}
+S1_TASKS = {"reach": {"action_free": 3, "failed": 1}, "button-press": {"action_free": 3}}
 
 
 # ----------------------------------------------------------------------------- shared by both sides
@@ -248,10 +260,148 @@ def _policy_cfg_kwargs() -> dict:
     )
 
 
+def _tiny_outcome_loss(lambda_nce: float = 1.0) -> OutcomeRepresentationLoss:
+    torch.manual_seed(0)
+    enc_cfg = encoder_preset("state", in_dim=S1_DIM, **S1_ENCODER)
+    loss = OutcomeRepresentationLoss(
+        enc_cfg.build_encoder(),
+        enc_cfg.build_heads(),
+        lambda_nce=lambda_nce,
+        lambda_ttg=0.5,
+        in_batch_negatives=True,
+        pos_weight=3.0,
+    )
+    loss.set_observation_key("state")
+    return loss
+
+
+def _stage1_batches() -> list[TensorDict]:
+    """Fixed Stage-I batches: 3 tasks on both slices (in-batch negatives cross the ranks); rank
+    1's slice holds fewer valid time-to-goal targets (NaN where invalid, as for failed demos)."""
+    out = []
+    for k in range(STEPS):
+        g = torch.Generator().manual_seed(200 + k)
+        valid = torch.ones(GLOBAL_BATCH, S1_K, 1, dtype=torch.bool)
+        valid[5:, 0] = False
+        valid[7, 1] = False
+        ttg = torch.rand(GLOBAL_BATCH, S1_K, 1, generator=g).masked_fill(~valid, float("nan"))
+        out.append(
+            TensorDict(
+                {
+                    ("anchor", "state"): torch.randn(GLOBAL_BATCH, S1_DIM, generator=g),
+                    ("positive", "state"): torch.randn(GLOBAL_BATCH, S1_DIM, generator=g),
+                    ("negatives", "state"): torch.randn(GLOBAL_BATCH, S1_NEG, S1_DIM, generator=g),
+                    "task_id": torch.tensor([0, 1, 2, 0, 1, 2, 0, 1]),
+                    ("step", "state"): torch.randn(GLOBAL_BATCH, S1_K, S1_DIM, generator=g),
+                    "time_to_goal": ttg,
+                    "ttg_valid": valid,
+                    "is_terminal": torch.rand(GLOBAL_BATCH, S1_K, 1, generator=g) > 0.6,
+                },
+                [GLOBAL_BATCH],
+            )
+        )
+    return out
+
+
+def _stage1_steps(ctx: DistributedContext, optimizer_name: str, lambda_nce: float = 1.0) -> dict:
+    """What ``train_outcome_encoder`` does per step, on fixed global batches."""
+    loss = _tiny_outcome_loss(lambda_nce)
+    step_module = ctx.wrap(OutcomeTrainingStep(loss, ctx))
+    optimizer = _optimizer(optimizer_name, loss.parameters())
+    losses, metrics_first = [], {}
+    for i, batch in enumerate(_stage1_batches()):
+        metrics = step_module(batch)
+        total = sum(v for k, v in metrics.items() if k.startswith("loss_"))
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        optimizer.step()
+        losses.append(ctx.mean(total.detach()))
+        if i == 0:
+            metrics_first = {k: ctx.mean(v.detach()) for k, v in metrics.items()}
+    weights = {k: v.detach().clone() for k, v in loss.state_dict().items()}
+    return {"weights": weights, "losses": losses, "metrics": metrics_first}
+
+
+def _stage1_cfg(data: Path, out: Path, **kw) -> OutcomeTrainingConfig:
+    base = dict(
+        data=[str(data)],
+        out=str(out),
+        obs_key="state",
+        preset="state",
+        encoder=S1_ENCODER,
+        batch_size=GLOBAL_BATCH,
+        num_negatives=S1_NEG,
+        num_step_frames=S1_K,
+        max_steps=4,
+        log_every=1,
+        checkpoint_every=2,
+        eval_fraction=0.0,
+    )
+    return OutcomeTrainingConfig(**(base | kw))
+
+
+def _stage1_worker(ctx: DistributedContext, out: Path, data: Path) -> tuple[dict, dict]:
+    """The Stage-I part of the worker (see the module doc)."""
+    from torchrl_core.cli import main as cli_main
+    from torchrl_core.pipeline import train_outcome_encoder
+
+    report: dict = {}
+    # the differentiable all-gather, with a non-contiguous incoming gradient (as the einsum of
+    # the InfoNCE negatives makes): each rank's rows get the sum of the ranks' gradients
+    g = torch.Generator().manual_seed(7)
+    rows = torch.randn(GLOBAL_BATCH, 3, 2, generator=g)
+    weights = torch.randn(3, GLOBAL_BATCH, 2, generator=g)
+    start, stop = shard_bounds(GLOBAL_BATCH, ctx.rank, ctx.world_size)
+    mine = rows[start:stop].clone().requires_grad_(True)
+    gathered = ctx.all_gather(mine)
+    (gathered.permute(1, 0, 2) * weights).sum().backward()
+    report["gather_rows_exact"] = torch.equal(gathered.detach(), rows)
+    want = ctx.world_size * weights.permute(1, 0, 2)[start:stop]
+    report["gather_grad_error"] = float((mine.grad - want).abs().max())
+
+    t = time.perf_counter()
+    tensors = {run: _stage1_steps(ctx, run) for run in ("adamw", "sgd")}
+    report["s1_steps_seconds"] = time.perf_counter() - t
+    t = time.perf_counter()
+    try:  # an uneven split is refused before the run folder is touched
+        train_outcome_encoder(_stage1_cfg(data, out / "s1_odd", batch_size=7), progress=False)
+    except ValueError as err:
+        report["s1_odd_error"] = str(err)
+    full = train_outcome_encoder(_stage1_cfg(data, out / "s1_full"), progress=False)
+    cut = train_outcome_encoder(
+        _stage1_cfg(data, out / "s1_part", max_minutes=1e-6), progress=False
+    )
+    resumed = train_outcome_encoder(_stage1_cfg(data, out / "s1_part"), resume=True, progress=False)
+    # the "w/o L_ttg" ablation: the time-to-goal head gets no gradient (DDP is told so)
+    ablation = train_outcome_encoder(
+        _stage1_cfg(data, out / "s1_ablation", lambda_ttg=0.0, max_steps=2), progress=False
+    )
+    report["s1_train_seconds"] = time.perf_counter() - t
+    report["s1_steps"] = [full.steps, cut.steps, resumed.steps, ablation.steps]
+    report["s1_diagnostics"] = full.diagnostics
+    t = time.perf_counter()
+    report["s1_cli_code"] = cli_main(
+        [
+            "train-encoder",
+            "--data", str(data),
+            "--out", str(out / "s1_cli"),
+            "--preset", "state",
+            "--batch-size", str(GLOBAL_BATCH),
+            "--num-negatives", str(S1_NEG),
+            "--num-step-frames", str(S1_K),
+            "--steps", "2",
+            "--eval-fraction", "0.3",
+            "--no-progress",
+        ]
+    )  # fmt: skip
+    report["s1_cli_seconds"] = time.perf_counter() - t
+    return report, tensors
+
+
 # ----------------------------------------------------------------------------- the worker
 
 
-def _worker(out: Path, data: Path) -> None:
+def _worker(out: Path, data: Path, stage1_data: Path) -> None:
     """Runs on each rank under torchrun; writes ``rank<r>.pt`` / ``rank<r>.json``."""
     from torchrl_core.cli import main as cli_main
     from torchrl_core.pipeline.policy_training import PolicyTrainingConfig, train_policy
@@ -333,6 +483,9 @@ def _worker(out: Path, data: Path) -> None:
     evaluations = json.loads((out / "cli" / "evaluations.json").read_text())
     report["cli_evaluations"] = evaluations
 
+    stage1_report, tensors["stage1"] = _stage1_worker(ctx, out, stage1_data)
+    report |= stage1_report
+
     torch.save(tensors, out / f"rank{ctx.rank}.pt")
     (out / f"rank{ctx.rank}.json").write_text(json.dumps(report))
     torch.distributed.destroy_process_group()
@@ -362,6 +515,16 @@ def ddp_run(tmp_path_factory):
         max_episode_steps=150,
         progress=False,
     )
+    stage1_data = root / "stage1_demos"  # two tasks: the in-batch negatives are other tasks'
+    for task, counts in S1_TASKS.items():
+        generate_task_datasets(
+            task,
+            stage1_data,
+            counts,
+            observation=ObservationConfig(obs=("state",)),
+            max_episode_steps=150,
+            progress=False,
+        )
     out = root / "runs"
     out.mkdir()
     env = dict(os.environ, OMP_NUM_THREADS="1", MUJOCO_GL=os.environ.get("MUJOCO_GL", "osmesa"))
@@ -369,7 +532,7 @@ def ddp_run(tmp_path_factory):
         sys.executable, "-m", "torch.distributed.run",
         f"--nproc_per_node={WORLD}", "--nnodes=1",
         "--master_addr=127.0.0.1", f"--master_port={_free_port()}",
-        __file__, str(out), str(data),
+        __file__, str(out), str(data), str(stage1_data),
     ]  # fmt: skip
     start = time.perf_counter()
     proc = subprocess.run(
@@ -379,7 +542,13 @@ def ddp_run(tmp_path_factory):
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-8000:]
     reports = [json.loads((out / f"rank{r}.json").read_text()) for r in range(WORLD)]
     tensors = [torch.load(out / f"rank{r}.pt", weights_only=False) for r in range(WORLD)]
-    return {"out": out, "reports": reports, "tensors": tensors, "seconds": seconds}
+    return {
+        "out": out,
+        "reports": reports,
+        "tensors": tensors,
+        "seconds": seconds,
+        "stage1_data": stage1_data,
+    }
 
 
 # ----------------------------------------------------------------------------- the tests
@@ -469,6 +638,117 @@ def test_train_policy_under_ddp_resumes_exactly_and_rank0_writes(ddp_run):
     assert r0["cli_evaluations"][0]["tasks"][f"{TASK}-v3"]["episodes"] == 2
 
 
+def test_stage1_steps_on_two_ranks_equal_one_process_on_the_global_batch(ddp_run):
+    rank0, rank1 = (t["stage1"] for t in ddp_run["tensors"])
+    for report in ddp_run["reports"]:  # the all-gather: exact rows, summed gradients
+        assert report["gather_rows_exact"] and report["gather_grad_error"] == 0.0
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the ranks (see the Stage-III test)
+    try:
+        single = {run: _stage1_steps(DistributedContext(), run) for run in ("adamw", "sgd")}
+        # what a wrong InfoNCE factor would train: the gradient W times too small or too large
+        wrong = {lam: _stage1_steps(DistributedContext(), "sgd", lam) for lam in (0.5, 2.0)}
+        loss, batch = _tiny_outcome_loss(), _stage1_batches()[0]
+        half = GLOBAL_BATCH // WORLD
+        with torch.no_grad():
+            per_slice = [float(loss.nce_loss(batch[r : r + half])["loss_nce"]) for r in (0, half)]
+    finally:
+        torch.set_num_threads(threads)
+    for run in ("adamw", "sgd"):
+        a, b, one = rank0[run], rank1[run], single[run]
+        for k in a["weights"]:  # the replicas: bitwise equal
+            assert torch.equal(a["weights"][k], b["weights"][k]), (run, k)
+        assert a["losses"] == b["losses"] and a["metrics"] == b["metrics"]
+        # the first loss (same weights) is the global batch's: the InfoNCE over all 8 rows, the
+        # slices' heads' losses weighted (rank 1 holds 4 of the 12 valid time-to-goal targets)
+        assert a["losses"][0] == pytest.approx(one["losses"][0], rel=1e-6, abs=0)
+        for k, v in one["metrics"].items():  # what train_outcome_encoder logs
+            assert a["metrics"][k] == pytest.approx(v, rel=1e-6, abs=1e-7), (run, k)
+        # after 3 steps: measured <= 6e-8 (SGD) and 1.5e-8 (AdamW) on the weights. Unlike
+        # Stage III's test, AdamW passes here: no gradient coordinate is near its eps
+        for k in one["weights"]:
+            torch.testing.assert_close(
+                a["weights"][k], one["weights"][k], rtol=0, atol=1e-6, msg=f"{run} {k}"
+            )
+        torch.testing.assert_close(
+            torch.tensor(a["losses"]), torch.tensor(one["losses"]), rtol=0, atol=1e-6
+        )
+    # the checks above can fail: the slices' own InfoNCE (no all-gather) is 12% off the global
+    # one here, and the InfoNCE gradient scaled by 1/W or W moves the weights by 0.1-0.2
+    global_nce = single["sgd"]["metrics"]["loss_nce"]
+    assert abs(sum(per_slice) / WORLD - global_nce) > 0.05 * global_nce
+    for lam, w in wrong.items():
+        moved = max(
+            float((rank0["sgd"]["weights"][k] - v).abs().max()) for k, v in w["weights"].items()
+        )
+        assert moved > 1e-2, (lam, moved)
+
+
+def test_train_outcome_encoder_under_ddp_equals_one_process_resumes_rank0_writes(ddp_run, tmp_path):
+    from torchrl_core.modules import load_outcome_encoder
+    from torchrl_core.pipeline import train_outcome_encoder
+
+    out = ddp_run["out"]
+    r0, r1 = ddp_run["reports"]
+    for report in (r0, r1):  # refused on every rank, before the run folder is made
+        assert "not a multiple of the 2 processes" in report["s1_odd_error"]
+    assert not (out / "s1_odd").exists()
+    full, cut, resumed, ablation = r0["s1_steps"]
+    # the ablation's time-to-goal head has no gradient: DDP (find_unused_parameters) finished
+    assert r1["s1_steps"] == r0["s1_steps"] and (full, cut, resumed, ablation) == (4, 1, 4, 2)
+    assert r0["s1_diagnostics"] == r1["s1_diagnostics"]  # rank 0's, returned on both
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:  # one process, same config: the same global batches (the sampler is seeded alike)
+        train_outcome_encoder(_stage1_cfg(ddp_run["stage1_data"], tmp_path / "one"), progress=False)
+    finally:
+        torch.set_num_threads(threads)
+
+    def logged(run: Path) -> list[float]:
+        csv = run / "logs" / "stage1" / "scalars" / "train" / "loss_total.csv"
+        return [float(line.split(",")[1]) for line in csv.read_text().split()]
+
+    ddp_losses, one_losses = logged(out / "s1_full"), logged(tmp_path / "one")
+    assert len(ddp_losses) == len(one_losses) == 4  # one logger (rank 0's), one line a step
+    assert ddp_losses[0] == pytest.approx(one_losses[0], rel=1e-6, abs=0)
+    torch.testing.assert_close(
+        torch.tensor(ddp_losses), torch.tensor(one_losses), rtol=0, atol=1e-6
+    )
+    states = {
+        name: torch.load(path / "checkpoint.pt", weights_only=False)
+        for name, path in (
+            ("ddp", out / "s1_full"),
+            ("resumed", out / "s1_part"),
+            ("one", tmp_path / "one"),
+        )
+    }
+    for part in ("encoder", "heads"):
+        for k, v in states["ddp"][part].items():
+            # cut after its first step and resumed: bitwise the uninterrupted run
+            assert torch.equal(v, states["resumed"][part][k]), (part, k)
+            # AdamW steps, measured <= 1.5e-8 from one process
+            torch.testing.assert_close(
+                v, states["one"][part][k], rtol=0, atol=1e-6, msg=f"{part} {k}"
+            )
+    assert states["ddp"]["step"] == states["resumed"]["step"] == 4
+    # one run folder per run, written by rank 0 (a second writer would have left temporaries)
+    assert sorted(p.name for p in (out / "s1_full").iterdir() if not p.name.startswith(".")) == [
+        "checkpoint.pt",
+        "diagnostics.json",
+        "encoder.pt",
+        "logs",
+        "stage1_config.json",
+    ]
+    # the CLI under torchrun, with held-out diagnostics and the plot (rank 0's)
+    assert r0["s1_cli_code"] == r1["s1_cli_code"] == 0
+    cli = out / "s1_cli"
+    diagnostics = json.loads((cli / "diagnostics.json").read_text())
+    assert diagnostics["steps"] == 2 and diagnostics["eval_episodes"] >= 2
+    assert (cli / "embeddings.png").stat().st_size > 10_000
+    assert load_outcome_encoder(cli / "encoder.pt")[1].obs_key == "state"
+
+
 def test_single_process_context_is_the_identity():
     ctx = DistributedContext()
     batch = _global_batches()[0]
@@ -477,6 +757,8 @@ def test_single_process_context_is_the_identity():
     assert isinstance(ctx.wrap(policy), type(policy))
     assert ctx.gather(3) == [3] and ctx.run_on_main(lambda: 4) == 4
     assert ctx.mean(torch.tensor(2.5)) == 2.5
+    x = torch.randn(3, 2)
+    assert ctx.all_gather(x) is x and ctx.count_weight(1, 4) == 1.0
     ctx.check_replicas(policy)
     ctx.barrier()
     # the weight that makes DP3's per-slice masked means average to the global masked mean
@@ -488,6 +770,33 @@ def test_single_process_context_is_the_identity():
     _, mp1_loss = _tiny_policy("mp1")
     assert two.loss_weight(mp1_loss, batch, shard) == 1.0  # a mean over rows: equal slices
     assert rank_seed(0, 0) == 0 and rank_seed(0, 1) != rank_seed(1, 1)
+
+
+def test_stage1_slice_weights_make_the_heads_losses_global_means():
+    loss, batch = _tiny_outcome_loss(), _stage1_batches()[0]
+    ranks = [DistributedContext(rank=r, world_size=WORLD, backend="gloo") for r in range(WORLD)]
+    factors = [
+        OutcomeTrainingStep(loss, ctx)._aux_factors(sub, batch, ctx.shard(batch))
+        for sub in (loss.ttg_loss, loss.terminal_loss)
+        for ctx in ranks
+    ]
+    # time-to-goal: a mean over the valid targets, 8 and 4 of 12 on the two slices
+    assert factors[:2] == [(2 * 8 / 12, 2 * 8 / 12), (2 * 4 / 12, 2 * 4 / 12)]
+    assert factors[2:] == [(1.0, 1.0), (1.0, 1.0)]  # terminal BCE: a mean over equal slices
+    # the weighted slice means average to the global means (by hand, without DDP)
+    one = loss(batch)
+    for name, sub in (("loss_ttg", loss.ttg_loss), ("loss_terminal", loss.terminal_loss)):
+        weighted = []
+        for ctx in ranks:
+            shard = ctx.shard(batch)
+            local = loss(shard)[name]
+            weighted.append(
+                local * OutcomeTrainingStep(loss, ctx)._aux_factors(sub, batch, shard)[0]
+            )
+        assert float(sum(weighted) / WORLD) == pytest.approx(float(one[name]), rel=1e-6)
+    loss.ttg_loss.reduction = "none"
+    with pytest.raises(ValueError, match="accepted reductions: 'mean', 'sum'"):
+        OutcomeTrainingStep(loss, ranks[0])._aux_factors(loss.ttg_loss, batch, batch[:4])
 
 
 def test_torchrun_environment_checks(monkeypatch):
@@ -636,4 +945,4 @@ def test_cli_study_executor_options_are_checked_before_anything_runs(tmp_path, c
 
 
 if __name__ == "__main__":  # the torchrun worker
-    _worker(Path(sys.argv[1]), Path(sys.argv[2]))
+    _worker(Path(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[3]))

@@ -31,6 +31,20 @@ Training on several processes (:class:`DistributedContext`)
     policy's condition + the backbone loss), on the plain inner network: DDP only sees the
     module's forward and backward, so the JVP needs no special handling (tested on CPU/gloo).
 
+    Stage I (:func:`~torchrl_core.pipeline.outcome_training.train_outcome_encoder`) follows the
+    same pattern (same global batch on every rank, rank 0 writes, one DDP-wrapped module:
+    :class:`OutcomeTrainingStep`), with one difference: the terminal InfoNCE contrasts each
+    anchor with the *other rows of the batch*, so a rank cannot compute it from its slice.
+    Each rank encodes its slice only, :meth:`DistributedContext.all_gather` collects the
+    embeddings of the whole global batch *with their gradient*, and every rank computes the
+    InfoNCE of the global batch: its value is the single-process loss. Its gradient needs no
+    weight: the backward of the all-gather sums, over the ``W`` ranks, the (equal) gradients
+    each rank's copy of the loss sends to this rank's rows, i.e. ``W`` times the global
+    loss's gradient for them; DDP's average over the ranks divides by ``W`` again, leaving the
+    global gradient. The auxiliary heads' losses are computed on the slice and weighted like
+    a mean over rows (``W * local / total``: 1 for the terminal head, the slices' share of the
+    valid rows for the masked time-to-goal mean).
+
 Study cells as jobs (:func:`make_study_executor`)
     :func:`~torchrl_core.pipeline.run_study` takes ``executor=``: any object with
     ``submit(fn, *args)`` returning a job with ``result()`` (a :mod:`concurrent.futures`
@@ -67,6 +81,7 @@ __all__ = [
     "EXECUTOR_KINDS",
     "TORCHRUN_ENV_VARS",
     "DistributedContext",
+    "OutcomeTrainingStep",
     "TrainingStep",
     "distributed_session",
     "init_distributed",
@@ -152,6 +167,25 @@ def _digests(module: nn.Module) -> list[tuple[str, str]]:
     return out
 
 
+class _AllGatherRows(torch.autograd.Function):
+    """``cat(all_gather(x))`` forward; backward: the all-reduced gradient of this rank's rows."""
+
+    @staticmethod
+    def forward(ctx: Any, tensor: torch.Tensor, rank: int, world_size: int) -> torch.Tensor:
+        tensor = tensor.contiguous()
+        parts = [torch.empty_like(tensor) for _ in range(world_size)]
+        torch.distributed.all_gather(parts, tensor)
+        ctx.rows = (rank * tensor.shape[0], (rank + 1) * tensor.shape[0])
+        return torch.cat(parts, dim=0)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, None, None]:
+        grad = grad.clone(memory_format=torch.contiguous_format)  # all_reduce works in place
+        torch.distributed.all_reduce(grad)
+        start, stop = ctx.rows
+        return grad[start:stop], None, None
+
+
 @dataclass(frozen=True)
 class DistributedContext:
     """Who this process is in a DDP run, and the few collectives the training loops need.
@@ -222,8 +256,25 @@ class DistributedContext:
         ):
             local = int((~shard.get(pad_key)).sum())
             total = int((~batch.get(pad_key)).sum())
-            return self.world_size * local / max(total, 1)
-        return self.world_size * shard.shape[0] / batch.shape[0]
+            return self.count_weight(local, total)
+        return self.count_weight(shard.shape[0], batch.shape[0])
+
+    def count_weight(self, local: int, total: int) -> float:
+        """``world_size * local / total``: the weight of a mean over ``local`` of ``total`` items.
+
+        A loss that is a mean over the ``local`` items (rows, valid steps...) of this rank's
+        slice, times this weight, averages over the ranks to the mean over all ``total`` items
+        of the global batch (``1.0`` for a single process; ``total = 0`` counts as 1).
+
+        Examples:
+            >>> DistributedContext(rank=1, world_size=2, backend="gloo").count_weight(3, 10)
+            0.6
+            >>> DistributedContext().count_weight(3, 10)
+            1.0
+        """
+        if not self.enabled:
+            return 1.0
+        return self.world_size * local / max(total, 1)
 
     def wrap(self, module: nn.Module, **ddp_kwargs: Any) -> nn.Module:
         """``module`` in :class:`~torch.nn.parallel.DistributedDataParallel` (or as it is).
@@ -264,6 +315,30 @@ class DistributedContext:
         t = torch.as_tensor(value, dtype=torch.float64).detach().to(self.device).reshape(1)
         torch.distributed.all_reduce(t)
         return float(t.item()) / self.world_size
+
+    def all_gather(self, tensor: torch.Tensor) -> torch.Tensor:
+        """Every rank's ``tensor``, concatenated along dim 0 in rank order, *with gradient*.
+
+        The rows of the global batch when each rank passes its slice (the slices have equal
+        shapes). Differentiable: the backward gives each rank the sum, over all ranks, of the
+        gradients of its rows (one all-reduce of the gathered tensor's gradient). With every
+        rank computing the same loss ``L`` of the gathered tensor, a rank's rows thus receive
+        ``world_size * dL/drows``, which DDP's gradient average brings back to ``dL/drows``
+        (see :class:`OutcomeTrainingStep`). A single process gets ``tensor`` itself.
+
+        This is :func:`torch.distributed.nn.functional.all_gather`'s maths, written here
+        because that function (deprecated in torch 2.13) returns wrong gradients on gloo when
+        the incoming gradient is not contiguous (its receive buffers copy the gradient's
+        strides, the scatter writes contiguous bytes): the einsum of the InfoNCE negatives
+        produces such a gradient.
+
+        Examples:
+            >>> DistributedContext().all_gather(torch.arange(3)).tolist()
+            [0, 1, 2]
+        """
+        if not self.enabled:
+            return tensor
+        return _AllGatherRows.apply(tensor, self.rank, self.world_size)
 
     def broadcast(self, obj: Any) -> Any:
         """Rank 0's ``obj`` on every rank (any picklable object)."""
@@ -467,6 +542,132 @@ class TrainingStep(nn.Module):
 
     def forward(self, batch: TensorDictBase) -> TensorDictBase:
         return self.loss_module(self.policy.loss_inputs(batch))
+
+
+class OutcomeTrainingStep(nn.Module):
+    """The Stage-I objective as one module, fed the *global* batch (what DDP wraps in Stage I).
+
+    For a single process (``ctx`` not enabled) the forward is ``loss_module(batch)``, as a dict.
+    Under DDP every rank passes the same global batch ``[B]`` and the module:
+
+    * encodes only this rank's rows (:meth:`DistributedContext.shard`): anchors, positives,
+      negatives and the auxiliary heads' step frames;
+    * all-gathers the anchors', positives' and negatives' embeddings *with gradient*
+      (:meth:`DistributedContext.all_gather`) and computes the terminal InfoNCE over the
+      global batch, with the global batch's ``task_id`` for the in-batch negatives: ``loss_nce``
+      and the ``nce_*`` metrics are the single-process ones on every rank. No weight: the
+      all-gather's backward gives this rank's rows the sum of the ``W`` ranks' (equal)
+      gradients, ``W * dL/dz``, and DDP's average divides by ``W``;
+    * computes the time-to-goal and terminal losses on its slice, weighted
+      (:meth:`DistributedContext.count_weight`) so that DDP's average is the global batch's
+      mean: the terminal BCE is a mean over rows (weight 1 with equal slices), the time-to-goal
+      loss a mean over the *valid* rows, whose number differs between slices. Their metrics
+      (``ttg_mae``, ``terminal_accuracy``) get the same weights.
+
+    So the sum of the ``loss_*`` entries is this rank's loss, whose DDP-averaged gradient is the
+    global batch's, and :meth:`DistributedContext.mean` of any entry is the global batch's value
+    (up to float rounding: the rows are encoded in smaller batches).
+
+    Args:
+        loss_module: the Stage-I objective (its encoder and heads are the trained modules).
+        ctx: where this process is (default: a single process).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from torchrl_core.modules import encoder_preset
+        >>> from torchrl_core.objectives import OutcomeRepresentationLoss
+        >>> enc_cfg = encoder_preset("state", in_dim=6)
+        >>> loss = OutcomeRepresentationLoss(enc_cfg.build_encoder(), enc_cfg.build_heads(),
+        ...                                  in_batch_negatives=True)
+        >>> loss.set_observation_key("state")
+        >>> batch = TensorDict({
+        ...     ("anchor", "state"): torch.randn(4, 6), ("positive", "state"): torch.randn(4, 6),
+        ...     ("negatives", "state"): torch.randn(4, 3, 6), "task_id": torch.tensor([0, 0, 1, 1]),
+        ...     ("step", "state"): torch.randn(4, 6), "time_to_goal": torch.rand(4, 1),
+        ...     "ttg_valid": torch.ones(4, 1, dtype=torch.bool),
+        ...     "is_terminal": torch.zeros(4, 1, dtype=torch.bool)}, [4])
+        >>> step = DistributedContext().wrap(OutcomeTrainingStep(loss))
+        >>> sorted(k for k in step(batch) if k.startswith("loss_"))
+        ['loss_nce', 'loss_terminal', 'loss_ttg']
+    """
+
+    def __init__(self, loss_module: nn.Module, ctx: DistributedContext | None = None) -> None:
+        super().__init__()
+        self.loss_module = loss_module
+        self.ctx = DistributedContext() if ctx is None else ctx
+
+    def forward(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+        # a dict, not a TensorDict: DDP looks for the output's tensors (find_unused_parameters)
+        if not self.ctx.enabled:
+            return dict(self.loss_module(batch).items())
+        loss = self.loss_module
+        active = loss._active()
+        if not active:
+            raise RuntimeError("All of lambda_nce, lambda_ttg and lambda_term are 0.")
+        shard = self.ctx.shard(batch)
+        local = shard.copy()  # the shared step embedding is written in the copy only
+        if any(sub is not loss.nce_loss for _, sub, _ in active):
+            key = loss.tensor_keys.step_embedding
+            if local.get(key, default=None) is None:
+                local.set(
+                    key, loss._embed(loss.encoder, local, "step_observation", "step_embedding")
+                )
+        out: dict[str, torch.Tensor] = {}
+        for name, sub, weight in active:
+            if sub is loss.nce_loss:
+                result, loss_factor, metric_factor = self._global_nce(batch, shard), 1.0, 1.0
+            else:
+                result = sub(local)
+                loss_factor, metric_factor = self._aux_factors(sub, batch, shard)
+            for key, value in result.items():
+                out[key] = value * (weight * loss_factor) if key == name else value * metric_factor
+        return out
+
+    def _global_nce(self, batch: TensorDictBase, shard: TensorDictBase) -> TensorDictBase:
+        """The InfoNCE of the global batch, from this rank's embeddings and the others'."""
+        from tensordict import TensorDict
+
+        nce, gather = self.loss_module.nce_loss, self.ctx.all_gather
+        keys = nce.tensor_keys
+        h = nce._embed(nce.encoder, shard, "anchor", "anchor_embedding")
+        p = nce._embed(nce.encoder, shard, "positive", "positive_embedding")
+        n = nce._embed(
+            nce.encoder,
+            shard,
+            "negatives",
+            "negatives_embedding",
+            required=not nce.in_batch_negatives,
+        )
+        td = TensorDict(
+            {keys.anchor_embedding: gather(h), keys.positive_embedding: gather(p)},
+            batch_size=batch.batch_size,
+        )
+        if n is not None:
+            td.set(keys.negatives_embedding, gather(n))
+        if nce.in_batch_negatives:
+            td.set(keys.task_id, nce._require(batch, "task_id"))
+        return nce(td)
+
+    def _aux_factors(
+        self, sub: nn.Module, batch: TensorDictBase, shard: TensorDictBase
+    ) -> tuple[float, float]:
+        """The weights of an auxiliary loss computed on the slice, and of its metric."""
+        if sub is self.loss_module.ttg_loss:  # a mean over the valid rows
+            local = int(sub._require(shard, "mask").bool().sum())
+            total = int(sub._require(batch, "mask").bool().sum())
+        else:  # the terminal BCE: a mean over every row (and step frame)
+            local = sub._require(shard, "is_terminal").numel()
+            total = sub._require(batch, "is_terminal").numel()
+        mean = self.ctx.count_weight(local, total)
+        if sub.reduction == "mean":
+            return mean, mean
+        if sub.reduction == "sum":
+            # the global sum is the slices' sum: DDP's average of world_size * local sums
+            return float(self.ctx.world_size), mean
+        raise ValueError(
+            f"{type(sub).__name__}(reduction={sub.reduction!r}) cannot be trained under DDP: a "
+            "loss must be a scalar; accepted reductions: 'mean', 'sum'."
+        )
 
 
 # ----------------------------------------------------------------------------- study executors

@@ -6,6 +6,11 @@ buffer with the terminal contrastive sampler, and minimise the Stage-I objective
 equation 4) with AdamW, logging with TorchRL's logger and checkpointing so that an interrupted
 run resumes where it stopped. At the end: the encoder checkpoint (heads kept apart), and the
 held-out diagnostics with a plot of the embeddings.
+
+Started by ``torchrun``, the processes train one encoder with DDP: every rank draws the same
+global batch, encodes its slice, and the terminal InfoNCE is computed over the global batch from
+all-gathered embeddings (:class:`~torchrl_core.pipeline.distributed.OutcomeTrainingStep`); only
+rank 0 writes the run folder (``docs/scale_out.md``).
 """
 
 from __future__ import annotations
@@ -41,7 +46,6 @@ from torchrl_core.modules import (
 from torchrl_core.objectives import OutcomeRepresentationLoss
 from torchrl_core.pipeline._device import (
     check_device_name,
-    resolve_device,
     rng_states,
     set_rng_states,
     to_cpu,
@@ -53,6 +57,12 @@ from torchrl_core.pipeline._finite import (
     non_finite_loss_message,
 )
 from torchrl_core.pipeline._run_dir import check_resumable, prepare_run_dir
+from torchrl_core.pipeline.distributed import (
+    DistributedContext,
+    OutcomeTrainingStep,
+    distributed_session,
+    shard_bounds,
+)
 from torchrl_core.pipeline.outcome_diagnostics import evaluate_outcome_encoder
 
 __all__ = [
@@ -302,6 +312,12 @@ def train_outcome_encoder(
 ) -> OutcomeTrainingResult:
     """Runs Stage I and writes ``encoder.pt``, ``diagnostics.json`` and ``embeddings.png``.
 
+    Started by ``torchrun`` (``torchrun --nproc_per_node=N -m torchrl_core.cli train-encoder
+    ...``), every process runs this and they train one encoder with DDP: ``batch_size`` is the
+    global batch (a multiple of ``N``), the terminal InfoNCE is over all of it (all-gathered
+    embeddings), and only rank 0 writes the run folder; every rank returns the same result
+    (:mod:`torchrl_core.pipeline.distributed`, ``docs/scale_out.md``).
+
     Examples:
         >>> cfg = OutcomeTrainingConfig(data=["data/demos"], out="runs/encoder", obs_key="state",
         ...                             preset="state", max_steps=500)  # doctest: +SKIP
@@ -309,12 +325,34 @@ def train_outcome_encoder(
         >>> result.diagnostics["terminal_auroc"]  # doctest: +SKIP
         0.99
     """
-    device = resolve_device(cfg.device)  # before touching the run folder: fail early
+    # resolves the device (one per rank under torchrun) before touching the run folder
+    with distributed_session(cfg.device) as ctx:
+        return _train_outcome_encoder(
+            cfg, ctx, resume=resume, overwrite=overwrite, progress=progress
+        )
+
+
+def _train_outcome_encoder(
+    cfg: OutcomeTrainingConfig,
+    ctx: DistributedContext,
+    *,
+    resume: bool,
+    overwrite: bool,
+    progress: bool,
+) -> OutcomeTrainingResult:
+    device = ctx.device
     out = Path(cfg.out)
-    checkpoint_path = prepare_run_dir(
-        out, resume=resume, overwrite=overwrite, marker="stage1_config.json", what="Stage-I"
-    )
-    (out / "stage1_config.json").write_text(json.dumps(asdict(cfg), indent=2))
+    if ctx.enabled:
+        shard_bounds(cfg.batch_size, ctx.rank, ctx.world_size)  # an uneven split fails early
+
+    def start_run_dir() -> Path | None:
+        path = prepare_run_dir(
+            out, resume=resume, overwrite=overwrite, marker="stage1_config.json", what="Stage-I"
+        )
+        (out / "stage1_config.json").write_text(json.dumps(asdict(cfg), indent=2))
+        return path
+
+    checkpoint_path = ctx.run_on_main(start_run_dir)  # under DDP: rank 0 only, errors on all
     torch.manual_seed(cfg.seed)
 
     datasets = _find_stage1_datasets(cfg)
@@ -351,6 +389,12 @@ def train_outcome_encoder(
     )
     loss_module.set_observation_key(cfg.obs_key)
     loss_module.to(device)  # the encoder, the heads and the loss's buffers (pos_weight)
+    # one module for the loss over the global batch (DDP all-reduces its gradients); a head
+    # whose term is off (lambda 0) gets no gradient, which DDP must be told
+    train_step = ctx.wrap(
+        OutcomeTrainingStep(loss_module, ctx),
+        find_unused_parameters=cfg.lambda_ttg == 0 or cfg.lambda_term == 0,
+    )
     optimizer = torch.optim.AdamW(
         loss_module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay
     )
@@ -384,11 +428,15 @@ def train_outcome_encoder(
             experiment_name="stage1",
             state_dict=logger_state,
         )
-        if cfg.logger
+        if cfg.logger and ctx.is_main
         else None
     )
 
     def save_checkpoint() -> None:
+        # under DDP rank 0 only: the ranks' weights, optimiser, sampler and random streams are
+        # the same (nothing in Stage I draws per-rank random numbers)
+        if not ctx.is_main:
+            return
         atomic_torch_save(
             {
                 "format": _CHECKPOINT_FORMAT,
@@ -409,17 +457,23 @@ def train_outcome_encoder(
         )
 
     budget = None if cfg.max_minutes is None else cfg.max_minutes * 60
-    bar = tqdm(total=cfg.max_steps, initial=step, desc="Stage I", unit="step", disable=not progress)
+    bar = tqdm(
+        total=cfg.max_steps,
+        initial=step,
+        desc="Stage I",
+        unit="step",
+        disable=not progress or not ctx.is_main,
+    )
     start = time.perf_counter() - elapsed
-    while step < cfg.max_steps and (budget is None or elapsed < budget):
+    while step < cfg.max_steps and (budget is None or ctx.all_true(elapsed < budget)):
         loss_module.train()
-        batch = buffer.sample()
+        batch = buffer.sample()  # the global batch: under DDP, the same on every rank
         if device.type != "cpu":
             batch = batch.to(device, non_blocking=True)  # host to device: safe without a sync
-        metrics = loss_module(batch)
+        metrics = train_step(batch)  # under DDP: this rank's share (see OutcomeTrainingStep)
         loss_keys = [k for k in metrics.keys() if k.startswith("loss_")]
         total = sum(metrics[k] for k in loss_keys)
-        if not torch.isfinite(total):
+        if not ctx.all_true(torch.isfinite(total)):  # under DDP: every rank decides alike
             message = non_finite_loss_message("Stage I", step + 1, metrics, loss_keys, batch)
             skipped_in_a_row += 1
             if cfg.on_non_finite == "raise" or skipped_in_a_row > MAX_CONSECUTIVE_SKIPS:
@@ -435,8 +489,9 @@ def train_outcome_encoder(
         elapsed = time.perf_counter() - start
         bar.update(1)
         if step % cfg.log_every == 0 or step == 1:
-            scalars = {k: float(v.detach()) for k, v in metrics.items()}
-            scalars["loss_total"] = float(total.detach())
+            # under DDP the averages over the ranks: the global batch's values
+            scalars = {k: ctx.mean(v.detach()) for k, v in metrics.items()}
+            scalars["loss_total"] = ctx.mean(total.detach())
             bar.set_postfix(
                 loss=f"{scalars['loss_total']:.3f}", acc=f"{scalars.get('nce_accuracy', 0):.2f}"
             )
@@ -446,6 +501,7 @@ def train_outcome_encoder(
         if step % cfg.checkpoint_every == 0:
             save_checkpoint()
     bar.close()
+    ctx.check_replicas(loss_module, "Stage-I encoder")  # under DDP: bitwise equal, or raise
     save_checkpoint()
     samples = step * cfg.batch_size
     torchrl_logger.info(
@@ -456,38 +512,24 @@ def train_outcome_encoder(
     # encoder file is written from CPU tensors as well.
     encoder.cpu()
     heads.cpu()
-    diagnostics = evaluate_outcome_encoder(
+    encoder_path = out / "encoder.pt"
+    diagnostics = ctx.run_on_main(  # under DDP: rank 0 evaluates and writes; all return its
+        _write_outputs,
+        cfg,
+        out,
         encoder,
         heads,
-        eval_frames,
-        obs_key=cfg.obs_key,
-        num_negatives=cfg.num_negatives,
-        seed=cfg.seed,
-        plot_path=out / "embeddings.png",
-    )
-    diagnostics |= {
-        "steps": step,
-        "train_seconds": round(elapsed, 1),
-        "negative_mix_drawn": sampler.mix_report(),
-        "skipped_non_finite_updates": skipped,
-        "train_frames": int(train_frames.shape[0]),
-        "eval_frames": int(eval_frames.shape[0]),
-    }
-    if logger is not None:
-        for k, v in diagnostics.items():
-            if isinstance(v, (int, float)):
-                logger.log_scalar(f"eval/{k}", float(v), step=step)
-    (out / "diagnostics.json").write_text(json.dumps(diagnostics, indent=2))
-    encoder_path = out / "encoder.pt"
-    save_outcome_encoder(
-        encoder_path,
-        encoder,
         enc_cfg,
-        extra={
-            "heads": heads.state_dict(),
-            "stage1": asdict(cfg),
-            "datasets": [str(ds.root) for ds in datasets],
-            "diagnostics": diagnostics,
+        datasets,
+        eval_frames,
+        logger,
+        {
+            "steps": step,
+            "train_seconds": round(elapsed, 1),
+            "negative_mix_drawn": sampler.mix_report(),
+            "skipped_non_finite_updates": skipped,
+            "train_frames": int(train_frames.shape[0]),
+            "eval_frames": int(eval_frames.shape[0]),
         },
     )
     return OutcomeTrainingResult(
@@ -497,3 +539,45 @@ def train_outcome_encoder(
         seconds=elapsed,
         samples_per_second=samples / max(elapsed, 1e-9),
     )
+
+
+def _write_outputs(
+    cfg: OutcomeTrainingConfig,
+    out: Path,
+    encoder: torch.nn.Module,
+    heads: torch.nn.Module,
+    enc_cfg: OutcomeEncoderConfig,
+    datasets: list[DemoDataset],
+    eval_frames: TensorDictBase,
+    logger: Any,
+    facts: dict[str, Any],
+) -> dict[str, Any]:
+    """The held-out diagnostics, ``diagnostics.json`` and ``encoder.pt``; returns the first."""
+    step = facts["steps"]
+    diagnostics = evaluate_outcome_encoder(
+        encoder,
+        heads,
+        eval_frames,
+        obs_key=cfg.obs_key,
+        num_negatives=cfg.num_negatives,
+        seed=cfg.seed,
+        plot_path=out / "embeddings.png",
+    )
+    diagnostics |= facts
+    if logger is not None:
+        for k, v in diagnostics.items():
+            if isinstance(v, (int, float)):
+                logger.log_scalar(f"eval/{k}", float(v), step=step)
+    (out / "diagnostics.json").write_text(json.dumps(diagnostics, indent=2))
+    save_outcome_encoder(
+        out / "encoder.pt",
+        encoder,
+        enc_cfg,
+        extra={
+            "heads": heads.state_dict(),
+            "stage1": asdict(cfg),
+            "datasets": [str(ds.root) for ds in datasets],
+            "diagnostics": diagnostics,
+        },
+    )
+    return diagnostics
