@@ -6,6 +6,7 @@ import json
 
 import pytest
 
+from torchrl_core._io import with_json_checksum
 from torchrl_core.cli import main as cli_main
 from torchrl_core.pipeline.study import (
     SHIPPED_STUDIES,
@@ -108,6 +109,7 @@ def test_study_end_to_end_resume_and_kill(tmp_path, monkeypatch):
         assert cell.final["episodes"] == 2 and len(cell.evaluations) == 1
     report = (out / "report" / "report.md").read_text()
     assert "mp1+core" in report and "tiny test study" in report
+    assert "evaluation faults: none" in report
     assert (out / "report" / "training_curves.png").stat().st_size > 5_000
     # the encoder and the prototypes are shared: one of each
     assert len(list((out / "encoders").rglob("encoder.pt"))) == 1
@@ -124,6 +126,15 @@ def test_study_end_to_end_resume_and_kill(tmp_path, monkeypatch):
     partial = run_study(cfg, out, progress=False, finished_only=True)
     assert [c.method for c in partial["cells"]] == ["mp1"] and partial["total"] == 2
     assert first[0].stat().st_mtime_ns == mtime
+    # the env faults met in a cell's final evaluation are listed in the report
+    record = json.loads(first[0].read_text())
+    fault = {"round": 0, "attempt": 1, "reason": "EOFError: worker 1 died", "outcome": "retried"}
+    record["evaluation_faults"] = {"reach-v3": {"faults": [fault], "errors": []}}
+    first[0].write_text(json.dumps(with_json_checksum(record)))
+    run_study(cfg, out, progress=False, finished_only=True)
+    report = (out / "report" / "report.md").read_text()
+    row = "| default/mp1/reach-v3/seed0 | reach-v3 | 0 | retried | EOFError: worker 1 died |"
+    assert "### Evaluation faults" in report and row in report
     with pytest.raises(ValueError, match="another config"):
         run_study(StudyConfig(**(TINY | {"seeds": [1]})), out, progress=False)
 
@@ -135,7 +146,7 @@ def test_ablation_shares_the_main_study_folder(tmp_path):
     mtime = baseline.stat().st_mtime_ns
     # results written before cells carried a fingerprint are matched through config.json
     record = json.loads(baseline.read_text())
-    del record["fingerprint"]
+    del record["fingerprint"], record["sha256"]  # such results carried no checksum either
     baseline.write_text(json.dumps(record))
     mtime = baseline.stat().st_mtime_ns
 

@@ -41,7 +41,7 @@ def _add_device(p: argparse.ArgumentParser, default: str | None, what: str) -> N
 
 
 def _add_generate(sub: argparse._SubParsersAction) -> None:
-    from torchrl_core.data import DEMONSTRATORS
+    from torchrl_core.data import DEMONSTRATORS, GENERATION_BACKENDS
     from torchrl_core.envs import OBS_MODES
 
     p = sub.add_parser(
@@ -108,7 +108,19 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
         help="base seed; each kind draws from its own disjoint seed range",
     )
     p.add_argument(
-        "--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes"
+        "--workers",
+        type=int,
+        default=None,
+        help="worker processes (or Ray actors with --backend ray), one env each (default: 1 "
+        f"with --backend serial, else min(2, cores) = {min(2, os.cpu_count() or 1)})",
+    )
+    p.add_argument(
+        "--backend",
+        default=None,
+        choices=GENERATION_BACKENDS,
+        help="where the episodes run: serial (this process, --workers 1), processes (spawned "
+        "worker processes) or ray (Ray actors; pip install 'torchrl-core[ray]'); the datasets "
+        "do not depend on it (default: serial for --workers 1, processes otherwise)",
     )
     p.add_argument("--out", default="data/demos", help="output root")
     p.add_argument("--overwrite", action="store_true", help="replace existing datasets")
@@ -141,6 +153,9 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     for flag in ("robot_demos", "action_free_demos", "failed_demos"):
         if getattr(args, flag) < 0:
             raise ValueError(f"--{flag.replace('_', '-')} must be >= 0.")
+    workers = args.workers
+    if workers is None:
+        workers = 1 if args.backend == "serial" else min(2, os.cpu_count() or 1)
     tasks = _expand_tasks(args.tasks)
     obs_kwargs = dict(
         obs=tuple(args.obs),
@@ -166,7 +181,8 @@ def _cmd_generate(args: argparse.Namespace) -> int:
             demonstrators={"action_free": DemonstratorConfig(kind=args.action_free_demonstrator)},
             seed=args.seed,
             max_episode_steps=args.max_episode_steps,
-            workers=args.workers,
+            workers=workers,
+            backend=args.backend,
             overwrite=args.overwrite,
             resume=args.resume,
             progress=not args.no_progress,
@@ -189,7 +205,10 @@ def _add_train_encoder(sub: argparse._SubParsersAction) -> None:
             "regression + terminal classification (paper, eq. 1-4). Writes OUT/encoder.pt (the "
             "encoder alone, heads kept in its extra), OUT/diagnostics.json and "
             "OUT/embeddings.png (held-out demos), checkpoints (resume with --resume) and "
-            "TorchRL logs (CSV by default)."
+            "TorchRL logs (CSV by default). Under torchrun (torchrun --nproc_per_node=N -m "
+            "torchrl_core.cli train-encoder ...) the N processes train one encoder with DDP: "
+            "--batch-size is the global batch (a multiple of N), the InfoNCE is over all of it, "
+            "and rank 0 writes OUT."
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
@@ -296,6 +315,8 @@ def _cmd_train_encoder(args: argparse.Namespace) -> int:
     result = train_outcome_encoder(
         cfg, resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress
     )
+    if os.environ.get("RANK", "0") != "0":  # under torchrun: rank 0 reports for all
+        return 0
     diag = result.diagnostics
     print(f"encoder      -> {result.encoder_path}")
     print(

@@ -22,9 +22,11 @@ from torchrl_core.data.external import (
     write_action_free_dataset,
 )
 from torchrl_core.data.generation import (
+    GENERATION_BACKENDS,
     SEED_OFFSETS,
     DemoSpec,
     ObservationConfig,
+    check_generation_backend,
     default_dataset_path,
     generate_demo_dataset,
     generate_demos,
@@ -51,6 +53,7 @@ __all__ = [
     "DEMO_KINDS",
     "FORMAT_NAME",
     "FORMAT_VERSION",
+    "GENERATION_BACKENDS",
     "SEED_OFFSETS",
     "DatasetFormatError",
     "DatasetIntegrityError",
@@ -60,6 +63,7 @@ __all__ = [
     "DemonstratorConfig",
     "ObservationConfig",
     "ScriptedDemonstrator",
+    "check_generation_backend",
     "default_dataset_path",
     "find_demo_datasets",
     "generate_demo_dataset",

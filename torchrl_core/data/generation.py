@@ -5,13 +5,24 @@ its own seed. The three kinds draw their seeds from disjoint ranges (:data:`SEED
 action-free demo never replays a robot demo's initial state (the authors' release overlaps the
 two). An episode is kept when its outcome matches its kind (success for ``robot`` and
 ``action_free``, failure for ``failed``); the next seed is tried otherwise. Seeds are consumed in
-order and kept in order, so the dataset is the same whatever the number of worker processes.
+order and kept in order, so the dataset is the same whatever the number of workers.
+
+Where the episodes run is one switch, ``backend`` (:data:`GENERATION_BACKENDS`):
+
+* ``"serial"``: one env in this process (the default for ``workers=1``);
+* ``"processes"``: ``workers`` spawned processes, one env each (the default for ``workers > 1``);
+* ``"ray"``: ``workers`` Ray actors, one env each (Ray is an optional dependency,
+  ``pip install "torchrl-core[ray]"``); an actor that dies is replaced and its seed re-run.
+
+Every backend hands out seeds in order, keeps a window of them in flight and accepts the results
+in seed order, so the kept episodes are bitwise the ones the serial backend keeps.
 """
 
 from __future__ import annotations
 
 import importlib.metadata
 import json
+import math
 import multiprocessing as mp
 import os
 import time
@@ -28,6 +39,7 @@ from torchrl import torchrl_logger
 from tqdm.auto import tqdm
 
 import torchrl_core
+from torchrl_core._ray import _import_ray
 from torchrl_core.data.dataset import (
     DEMO_KINDS,
     _episode_bounds,
@@ -46,9 +58,11 @@ from torchrl_core.envs.point_cloud import DEFAULT_CROP_BOX, FPS_BACKENDS, check_
 from torchrl_core.envs.tasks import resolve_task_name, task_id
 
 __all__ = [
+    "GENERATION_BACKENDS",
     "SEED_OFFSETS",
     "DemoSpec",
     "ObservationConfig",
+    "check_generation_backend",
     "default_dataset_path",
     "generate_demo_dataset",
     "generate_demos",
@@ -60,6 +74,57 @@ SEED_OFFSETS = {"robot": 0, "action_free": 1_000_000, "failed": 2_000_000, "eval
 evaluation episodes, so no evaluation episode starts where a demonstration did."""
 
 _DEFAULT_DEMONSTRATOR = {"robot": "expert", "action_free": "expert", "failed": "stopped"}
+
+GENERATION_BACKENDS: tuple[str, ...] = ("serial", "processes", "ray")
+"""Where demo generation runs (see the module docstring): same episodes, different placement."""
+
+
+def check_generation_backend(backend: str | None, workers: int) -> str:
+    """Validates a generation backend choice; returns the backend that will run.
+
+    ``None`` keeps the historical rule: ``"serial"`` for ``workers=1``, ``"processes"`` otherwise.
+    ``"serial"`` runs in this process, so it takes ``workers=1`` only; ``"processes"`` and
+    ``"ray"`` run ``workers`` processes or Ray actors (``workers=1`` included).
+
+    Args:
+        backend: one of :data:`GENERATION_BACKENDS`, or ``None``.
+        workers: processes or actors, an integer >= 1.
+
+    Returns:
+        The backend name.
+
+    Raises:
+        ValueError: an unknown backend (the message lists the accepted ones), ``workers`` not a
+            positive integer, or ``"serial"`` with ``workers > 1``.
+
+    Examples:
+        >>> check_generation_backend(None, 1), check_generation_backend(None, 2)
+        ('serial', 'processes')
+        >>> check_generation_backend("ray", 1)
+        'ray'
+        >>> check_generation_backend("threads", 2)
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown generation backend 'threads'; accepted values: ['serial', 'processes', 'ray'].
+        >>> check_generation_backend("serial", 2)
+        Traceback (most recent call last):
+        ...
+        ValueError: the serial generation backend runs in this process (workers=1), got workers=2; use backend='processes' or 'ray' for more workers.
+    """
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive integer (>= 1), got {workers!r}.")
+    if backend is None:
+        return "serial" if workers == 1 else "processes"
+    if backend not in GENERATION_BACKENDS:
+        raise ValueError(
+            f"unknown generation backend {backend!r}; accepted values: {list(GENERATION_BACKENDS)}."
+        )
+    if backend == "serial" and workers != 1:
+        raise ValueError(
+            f"the serial generation backend runs in this process (workers=1), got "
+            f"workers={workers}; use backend='processes' or 'ray' for more workers."
+        )
+    return backend
 
 
 @dataclass
@@ -216,6 +281,20 @@ def _run_in_process(seed: int) -> tuple[int, bool, TensorDictBase | None]:
     return _WORKER(seed)
 
 
+class _RayEpisodeActor:
+    """The body of a Ray actor: builds its episode worker once, then rolls out the seeds it gets."""
+
+    def __init__(self, spec: DemoSpec, worker_cls: type[_EpisodeWorker]) -> None:
+        torch.set_num_threads(1)  # one actor per CPU: intra-op threads would only contend
+        self.worker = worker_cls(spec)
+
+    def pid(self) -> int:
+        return os.getpid()
+
+    def run(self, seed: int) -> tuple[int, bool, TensorDictBase | None]:
+        return self.worker(seed)
+
+
 def _finalize_episode(
     traj: TensorDictBase, spec: DemoSpec, index: int, seed: int
 ) -> TensorDictBase:
@@ -234,34 +313,66 @@ def _finalize_episode(
 
 
 def generate_demos(
-    spec: DemoSpec, *, workers: int = 1, progress: bool = True
+    spec: DemoSpec,
+    *,
+    workers: int = 1,
+    backend: str | None = None,
+    progress: bool = True,
+    max_retries: int = 2,
+    ray_init_kwargs: dict[str, Any] | None = None,
+    ray_actor_options: dict[str, Any] | None = None,
 ) -> tuple[TensorDictBase, dict[str, Any]]:
     """Generates the episodes of ``spec``.
+
+    The episodes do not depend on ``backend`` or ``workers``: seeds are tried in order and the
+    results accepted in seed order whatever runs them, so every backend keeps the episodes (and
+    rejects the seeds) that the serial one does, bitwise.
 
     Args:
         spec: what to generate.
 
     Keyword Args:
-        workers: processes to use (one environment each); 1 runs in this process.
+        workers: processes or Ray actors to use (one environment each).
+        backend: ``"serial"`` (this process; ``workers`` must be 1), ``"processes"``
+            (``workers`` spawned processes) or ``"ray"`` (``workers`` Ray actors); ``None``:
+            ``"serial"`` for ``workers=1``, ``"processes"`` otherwise (see
+            :func:`check_generation_backend`).
         progress: show a tqdm progress bar.
+        max_retries: ``"ray"``: times a seed is re-run on a fresh actor after the actor running
+            it died (its process killed, out of memory) before generation fails.
+        ray_init_kwargs: ``"ray"``: arguments of ``ray.init`` when no Ray runtime is running
+            yet (one already connected to, e.g. a cluster, is used as it is).
+        ray_actor_options: ``"ray"``: options of each actor for ``ray.remote`` (default
+            ``{"num_cpus": 1}``).
 
     Returns:
         ``(episodes, info)``: the ``[num_steps]`` TensorDict of concatenated episodes and a dict
-        with the kept and rejected seeds, the attempt count and the wall time.
+        with the kept and rejected seeds, the attempt count, the wall time, the backend and its
+        worker count, and (``"ray"``) the actor restarts.
 
     Raises:
+        ValueError: an unknown backend, ``workers < 1``, ``backend="serial"`` with
+            ``workers > 1``, or a negative ``max_retries``.
+        ImportError: ``backend="ray"`` without Ray installed (the message says how to install it).
         RuntimeError: fewer than ``num_episodes`` episodes matched their kind within
-            ``max_attempts`` seeds.
+            ``max_attempts`` seeds; or (``"ray"``) a seed's actor died more than
+            ``max_retries`` times, or an actor could not be built.
 
     Examples:
         >>> spec = DemoSpec("reach", "robot", 2, observation=ObservationConfig(obs=("state",)))
         >>> episodes, info = generate_demos(spec, progress=False)
-        >>> episodes["episode"].unique().tolist(), info["seeds"]
-        ([0, 1], [0, 1])
+        >>> episodes["episode"].unique().tolist(), info["seeds"], info["backend"]
+        ([0, 1], [0, 1], 'serial')
+        >>> generate_demos(spec, backend="threads")
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown generation backend 'threads'; accepted values: ['serial', 'processes', 'ray'].
     """
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}.")
+    backend = check_generation_backend(backend, workers)
+    if isinstance(max_retries, bool) or not isinstance(max_retries, int) or max_retries < 0:
+        raise ValueError(f"max_retries must be an integer >= 0, got {max_retries!r}.")
     start = time.perf_counter()
+    restarts: list[dict[str, Any]] = []
     kept: list[TensorDictBase] = []
     seeds: list[int] = []
     rejected: list[int] = []
@@ -286,7 +397,7 @@ def generate_demos(
     try:
         if spec.num_episodes == 0:
             pass
-        elif workers == 1:
+        elif backend == "serial":
             worker = _EpisodeWorker(spec)
             try:
                 for seed in candidates:
@@ -295,8 +406,20 @@ def generate_demos(
                         break
             finally:
                 worker.close()
-        else:
+        elif backend == "processes":
             _generate_parallel(spec, workers, candidates, accept, lambda: len(kept))
+        else:
+            _generate_ray(
+                spec,
+                workers,
+                candidates,
+                accept,
+                lambda: len(kept),
+                restarts,
+                max_retries=max_retries,
+                ray_init_kwargs=ray_init_kwargs,
+                ray_actor_options=ray_actor_options,
+            )
     finally:
         bar.close()
     if len(kept) < spec.num_episodes:
@@ -310,7 +433,11 @@ def generate_demos(
         "rejected_seeds": rejected,
         "attempts": len(seeds) + len(rejected),
         "seconds": round(time.perf_counter() - start, 2),
+        "backend": backend,
+        "workers": workers,
     }
+    if backend == "ray":
+        info["actor_restarts"] = restarts
     episodes = torch.cat(kept) if kept else TensorDict({}, batch_size=[0])
     return episodes, info
 
@@ -340,6 +467,103 @@ def _generate_parallel(spec, workers, candidates, accept, num_kept) -> None:
                 fut.cancel()
 
 
+def _generate_ray(
+    spec: DemoSpec,
+    workers: int,
+    candidates,
+    accept,
+    num_kept,
+    restarts: list[dict[str, Any]],
+    *,
+    max_retries: int,
+    ray_init_kwargs: dict[str, Any] | None,
+    ray_actor_options: dict[str, Any] | None,
+) -> None:
+    # The window of _generate_parallel over Ray actors. Each actor runs the seeds it is handed in
+    # the order it got them, so when the head of the window (the lowest seed in flight) finds its
+    # actor dead, that actor's later seeds in the window are lost too: they all go, in order, to
+    # a fresh actor, and only the head seed counts a retry (it was the one running, or the one
+    # whose result was lost with the process). Results are accepted in seed order as before, so
+    # no seed is dropped or accepted twice.
+    ray = _import_ray("demo generation with backend='ray'", "backend='serial' or 'processes'")
+    options = {"num_cpus": 1, **(ray_actor_options or {})}
+    if not ray.is_initialized():
+        # a local runtime with at least a CPU per actor: with fewer, actors would wait forever
+        # (more actors than cores oversubscribe them, as workers > cores processes do)
+        need = math.ceil(workers * float(options["num_cpus"]))
+        ray.init(
+            **{
+                "include_dashboard": False,
+                "logging_level": "WARNING",
+                "num_cpus": max(os.cpu_count() or 1, need),
+                **(ray_init_kwargs or {}),
+            }
+        )
+    remote_actor = ray.remote(**options)(_RayEpisodeActor)
+    # the worker class is looked up here and handed to the actors, so that they build exactly
+    # the class this process sees (a test injects faults with a subclass)
+    worker_cls = _EpisodeWorker
+    name = f"demo generation (ray) of {spec.task} {spec.kind}"
+
+    def spawn():
+        return remote_actor.remote(spec, worker_cls)
+
+    actors = [spawn() for _ in range(workers)]
+    try:
+        try:
+            ray.get([actor.pid.remote() for actor in actors])
+        except ray.exceptions.RayError as err:
+            raise RuntimeError(
+                f"{name}: the actors could not build their env and demonstrator (is "
+                "torchrl_core installed where Ray runs them?)"
+            ) from err
+        window: deque[list[Any]] = deque()  # [seed, actor index, object ref], in seed order
+        deaths: dict[int, int] = {}
+        while True:
+            while len(window) < 2 * workers:
+                seed = next(candidates, None)
+                if seed is None:
+                    break
+                load = [0] * workers
+                for _, idx, _ in window:
+                    load[idx] += 1
+                idx = load.index(min(load))
+                window.append([seed, idx, actors[idx].run.remote(seed)])
+            if not window:
+                return
+            seed, idx, ref = window[0]
+            try:
+                result = ray.get(ref)
+            except (ray.exceptions.RayActorError, ray.exceptions.WorkerCrashedError) as err:
+                deaths[seed] = deaths.get(seed, 0) + 1
+                reason = f"{type(err).__name__}: {str(err).strip().splitlines()[0][:200]}"
+                if deaths[seed] > max_retries:
+                    raise RuntimeError(
+                        f"{name}: the actor running seed {seed} died {deaths[seed]} time(s) "
+                        f"(max_retries={max_retries}); last: {reason}"
+                    ) from err
+                restarts.append({"seed": seed, "attempt": deaths[seed], "reason": reason})
+                torchrl_logger.warning(
+                    f"{name}: actor {idx} died running seed {seed} ({reason}); starting a new "
+                    f"one and re-running its seeds (retry {deaths[seed]} of {max_retries})"
+                )
+                ray.kill(actors[idx], no_restart=True)
+                actors[idx] = spawn()
+                for entry in window:
+                    if entry[1] == idx:
+                        entry[2] = actors[idx].run.remote(entry[0])
+                continue
+            except ray.exceptions.RayTaskError as err:  # the episode raised: not a lost actor
+                raise RuntimeError(f"{name}: seed {seed} raised in actor {idx}") from err
+            window.popleft()
+            accept(result)
+            if num_kept() == spec.num_episodes:
+                return
+    finally:
+        for actor in actors:
+            ray.kill(actor, no_restart=True)
+
+
 def _versions() -> dict[str, str]:
     out = {"torchrl_core": torchrl_core.__version__}
     for pkg in ("torch", "torchrl", "tensordict", "metaworld", "mujoco"):
@@ -355,6 +579,7 @@ def generate_demo_dataset(
     path: str | os.PathLike,
     *,
     workers: int = 1,
+    backend: str | None = None,
     overwrite: bool = False,
     progress: bool = True,
 ) -> Path:
@@ -369,7 +594,7 @@ def generate_demo_dataset(
         path: the dataset folder to create.
 
     Keyword Args:
-        workers, progress: as in :func:`generate_demos`.
+        workers, backend, progress: as in :func:`generate_demos`.
         overwrite: replace an existing dataset at ``path`` (see :func:`write_demo_dataset`).
 
     Returns:
@@ -395,11 +620,12 @@ def generate_demo_dataset(
         >>> shutil.rmtree(root)
     """
     path = Path(path)
+    check_generation_backend(backend, workers)
     if path.exists() and not overwrite:
         raise FileExistsError(
             f"{path} already exists; pass overwrite=True (CLI: --overwrite) to replace it."
         )
-    episodes, info = generate_demos(spec, workers=workers, progress=progress)
+    episodes, info = generate_demos(spec, workers=workers, backend=backend, progress=progress)
     starts, lengths = _episode_bounds(episodes["episode"]) if episodes.numel() else ([], [])
     metadata = {
         "task_id": task_id(spec.task),
@@ -471,6 +697,7 @@ def generate_task_datasets(
     seed: int = 0,
     max_episode_steps: int = 300,
     workers: int = 1,
+    backend: str | None = None,
     overwrite: bool = False,
     resume: bool = False,
     progress: bool = True,
@@ -487,7 +714,8 @@ def generate_task_datasets(
         demonstrators: demonstrator per kind (defaults: expert, expert, stopped).
         action_free_observation: observation settings of the action-free and failed demos
             (e.g. ``remove_robot=True`` for an embodiment-free view).
-        seed, max_episode_steps, workers, overwrite, progress: as in :func:`generate_demo_dataset`.
+        seed, max_episode_steps, workers, backend, overwrite, progress: as in
+            :func:`generate_demo_dataset`.
         resume: keep the datasets that already exist with the same settings and generate the
             others (after an interruption); an existing dataset with other settings is an error.
 
@@ -524,6 +752,7 @@ def generate_task_datasets(
         True
         >>> shutil.rmtree(root)
     """
+    check_generation_backend(backend, workers)  # before anything is generated
     observation = observation or ObservationConfig()
     visual = action_free_observation or observation
     demonstrators = demonstrators or {}
@@ -558,6 +787,11 @@ def generate_task_datasets(
         )
     for kind, spec in todo.items():
         generate_demo_dataset(
-            spec, paths[kind], workers=workers, overwrite=overwrite, progress=progress
+            spec,
+            paths[kind],
+            workers=workers,
+            backend=backend,
+            overwrite=overwrite,
+            progress=progress,
         )
     return paths

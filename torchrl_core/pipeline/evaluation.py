@@ -44,6 +44,8 @@ from torchrl.envs.batched_envs import BatchedEnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
+from torchrl_core._ray import _import_ray
+
 __all__ = [
     "EVAL_BACKENDS",
     "EvaluationResult",
@@ -427,17 +429,6 @@ def evaluate_policy(
 
 
 # ----------------------------------------------------------------------------- Ray
-
-
-def _import_ray():
-    try:
-        import ray
-    except ImportError as err:
-        raise ImportError(
-            "the 'ray' evaluation backend needs Ray, which is not installed: `pip install ray` "
-            "(an optional dependency). Without it, use backend='serial' or 'parallel'."
-        ) from err
-    return ray
 
 
 class _RoundWorker:

@@ -32,8 +32,19 @@ import torch
 from torchrl import torchrl_logger
 from tqdm.auto import tqdm
 
-from torchrl_core._io import IntegrityError, atomic_write_text, check_format
-from torchrl_core.data import DemonstratorConfig, ObservationConfig, generate_task_datasets
+from torchrl_core._io import (
+    IntegrityError,
+    atomic_write_text,
+    check_format,
+    verify_json_checksum,
+    with_json_checksum,
+)
+from torchrl_core.data import (
+    DemonstratorConfig,
+    ObservationConfig,
+    check_generation_backend,
+    generate_task_datasets,
+)
 from torchrl_core.envs.tasks import TASK_GROUPS, resolve_task_name
 from torchrl_core.pipeline._device import check_device_name, resolve_device
 from torchrl_core.pipeline.evaluation import check_eval_backend
@@ -155,6 +166,10 @@ class StudyConfig:
             (``final_workers`` Ray actors); the results do not depend on it, so it is not part
             of a cell's fingerprint (:mod:`~torchrl_core.pipeline.evaluation`).
         final_workers: worker processes of the final evaluation (``"ray"``: actors).
+        demo_backend: where the demos are generated, ``"processes"`` (2 spawned processes, the
+            default), ``"serial"`` (this process) or ``"ray"`` (2 Ray actors); the demos do not
+            depend on it, so, like ``final_backend``, it is not part of a study's identity
+            (:mod:`~torchrl_core.data.generation`).
         multi_task: one policy over all tasks per (method, seed) instead of one per task.
         settings: the ablation rows (default: one ``default`` setting).
         paper_reference: the paper's reported numbers ``{method: {group_or_task: percent}}``.
@@ -195,6 +210,7 @@ class StudyConfig:
     final_envs: int = 4
     final_backend: str = "serial"
     final_workers: int | None = None
+    demo_backend: str = "processes"
     multi_task: bool = False
     settings: list[StudySetting] = field(default_factory=lambda: [StudySetting()])
     paper_reference: dict[str, dict[str, float]] | None = None
@@ -203,6 +219,7 @@ class StudyConfig:
     def __post_init__(self) -> None:
         self.device = check_device_name(self.device)
         check_eval_backend(self.final_backend, self.final_workers, self.final_envs)
+        check_generation_backend(self.demo_backend, 1)
         tasks: list[str] = []
         for name in self.tasks:
             group = TASK_GROUPS.get(str(name).lower().replace("-", "_"))
@@ -296,6 +313,7 @@ def _read_cell_result(path: Path) -> dict[str, Any]:
             what="study result",
             fix=fix,
         )
+    verify_json_checksum(record, path, what="study result", fix=fix)
     return record
 
 
@@ -383,7 +401,8 @@ class _Runner:
                     "action_free": DemonstratorConfig(kind=d["action_free_demonstrator"])
                 },
                 max_episode_steps=int(d["max_episode_steps"]),
-                workers=2,
+                workers=1 if self.cfg.demo_backend == "serial" else 2,
+                backend=self.cfg.demo_backend,
                 resume=True,
                 progress=self.progress,
             )
@@ -612,21 +631,23 @@ class _Runner:
         atomic_write_text(
             result_file,
             json.dumps(
-                {
-                    "format": _RESULT_FORMAT,
-                    "format_version": _RESULT_FORMAT_VERSION,
-                    "cell": {
-                        "setting": cell.setting.name,
-                        "method": cell.method,
-                        "tasks": cell.tasks,
-                        "seed": cell.seed,
-                    },
-                    "cells": [c.to_dict() for c in cells],
-                    "fingerprint": fingerprint,
-                    "seconds": {k: round(v, 1) for k, v in timings.items()},
-                    "train_iterations_per_second": round(trained.iterations_per_second, 2),
-                    **({"evaluation_faults": eval_faults} if eval_faults else {}),
-                },
+                with_json_checksum(
+                    {
+                        "format": _RESULT_FORMAT,
+                        "format_version": _RESULT_FORMAT_VERSION,
+                        "cell": {
+                            "setting": cell.setting.name,
+                            "method": cell.method,
+                            "tasks": cell.tasks,
+                            "seed": cell.seed,
+                        },
+                        "cells": [c.to_dict() for c in cells],
+                        "fingerprint": fingerprint,
+                        "seconds": {k: round(v, 1) for k, v in timings.items()},
+                        "train_iterations_per_second": round(trained.iterations_per_second, 2),
+                        **({"evaluation_faults": eval_faults} if eval_faults else {}),
+                    }
+                ),
                 indent=2,
             ),
         )
@@ -686,7 +707,7 @@ def run_study(
         saved = json.loads(config_file.read_text())
         # where it runs (device, evaluation backend) is not part of a study's identity: a
         # study may resume on another device or backend (older configs lack the backend keys)
-        placement = ("device", "final_backend", "final_workers")
+        placement = ("device", "final_backend", "final_workers", "demo_backend")
         saved = {k: v for k, v in saved.items() if k not in placement}
         same = {k: v for k, v in json.loads(json.dumps(wanted)).items() if k not in placement}
         if saved != same:
@@ -713,12 +734,15 @@ def run_study(
     if executor is not None:  # the cells run as jobs; the loop below reads their results
         _run_cells_as_jobs(runner, todo, executor, seconds)
     bar = tqdm(total=len(todo), desc=f"study {cfg.name}", unit="cell", disable=not progress)
+    faults: dict[str, Any] = {}
     for cell in todo:
         bar.set_postfix_str(cell.folder)
         results += runner.run_cell(cell)
         record = _read_cell_result(out / "cells" / cell.folder / "result.json")
         for stage, s in record["seconds"].items():
             seconds[stage] = seconds.get(stage, 0.0) + s
+        if record.get("evaluation_faults"):
+            faults[cell.folder] = record["evaluation_faults"]
         bar.update(1)
     bar.close()
     report = write_report(
@@ -728,7 +752,8 @@ def run_study(
         paper_reference=cfg.paper_reference,
         extra_markdown=_report_header(
             cfg, len(todo), len(cells), seconds, time.perf_counter() - start
-        ),
+        )
+        + _faults_section(faults),
     )
     torchrl_logger.info(f"study {cfg.name}: {len(todo)}/{len(cells)} cells -> {report['report']}")
     return {
@@ -791,6 +816,28 @@ def _study_files(cfg: StudyConfig, out: Path) -> tuple[Path, Path]:
     if not home.is_file() or json.loads(home.read_text()).get("name") == cfg.name:
         return home, out / "report"
     return out / "studies" / f"{cfg.name}.json", out / f"report-{cfg.name}"
+
+
+def _faults_section(faults: dict[str, Any]) -> str:
+    """The report's account of the env faults met in the final evaluations (none: one line)."""
+    if not faults:
+        return "\n- evaluation faults: none (every episode of every cell ran to its end)"
+    lines = ["", "", "### Evaluation faults", ""]
+    lines.append(
+        "Env or worker faults met during the final evaluations. A retried round was re-run "
+        "from its seeds after the env was restarted (same episodes); a recorded one counts its "
+        "episodes as failures, in the denominator."
+    )
+    lines += ["", "| cell | task | round | outcome | reason |", "|---|---|---|---|---|"]
+    for folder, tasks in faults.items():
+        for task, record in tasks.items():
+            for fault in record.get("faults", []):
+                reason = str(fault.get("reason", "")).replace("|", "/").replace("\n", " ")[:160]
+                lines.append(
+                    f"| {folder} | {task} | {fault.get('round', '')} | "
+                    f"{fault.get('outcome', '')} | {reason} |"
+                )
+    return "\n".join(lines)
 
 
 def _report_header(
