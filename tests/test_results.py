@@ -273,9 +273,9 @@ def test_markdown_tables_dp3_protocol(cells):
     assert "Medium" not in rows[0] and "Very Hard" not in rows[0]
     assert "| dp3 | 70.0 ± 30.0 | 50.0 ± 17.3 | 60.0 ± 23.7 |" in rows
     # dp3+core lacks the hard task: '—' there, and its average is marked as covering 1 of 2.
-    assert "| dp3+core | 95.0 ± 0.0 | — | 95.0 ± 0.0 (1/2 tasks) |" in rows
+    assert "| dp3+core | 95.0 (1 seed) | — | 95.0 (1 seed) (1/2 tasks) |" in rows
     assert "| Task | Group | dp3 | dp3+core |" in rows
-    assert "| reach-v3 | Easy | 70.0 ± 30.0 | 95.0 ± 0.0 |" in rows
+    assert "| reach-v3 | Easy | 70.0 ± 30.0 | 95.0 (1 seed) |" in rows
     assert "| assembly-v3 | Hard | 50.0 ± 17.3 | — |" in rows
     assert "top-5" in text
 

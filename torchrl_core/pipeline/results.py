@@ -328,7 +328,11 @@ def _task_order(task: str) -> tuple[int, int]:
 
 def _aggregate(entries: list[dict[str, Any]], level: float) -> dict[str, Any]:
     """Group/average entry from per-task entries of one method (the paper's convention)."""
-    out: dict[str, Any] = {"tasks": [e["task"] for e in entries], "num_tasks": len(entries)}
+    out: dict[str, Any] = {
+        "tasks": [e["task"] for e in entries],
+        "num_tasks": len(entries),
+        "num_seeds": min(len(e["seeds"]) for e in entries),  # the fewest seeds of a task
+    }
     dp3 = [e["dp3"] for e in entries if e["dp3"] is not None]
     # A group value is only given when every task has one, so that it averages the same tasks
     # as the final-protocol value beside it.
@@ -533,7 +537,10 @@ def _fmt(entry: dict[str, Any] | None, protocol: str, expected_tasks: int | None
     if entry[protocol] is None:
         return "n/a"  # run, but without periodic evaluations
     value = entry[protocol]
-    text = f"{100 * value['mean']:.1f} ± {100 * value['std']:.1f}"
+    seeds = len(entry["seeds"]) if "seeds" in entry else entry.get("num_seeds", 2)
+    # one seed has no seed-to-seed spread: no '± 0.0' that would read as a measured one
+    text = f"{100 * value['mean']:.1f}"
+    text += f" ± {100 * value['std']:.1f}" if seeds > 1 else " (1 seed)"
     if protocol == "final":
         text += f" [{100 * value['ci_low']:.1f}, {100 * value['ci_high']:.1f}]"
     if expected_tasks is not None and entry["num_tasks"] != expected_tasks:
@@ -631,7 +638,8 @@ def markdown_tables(
             else f" of each seed's top-{summary['k']} evaluation mean"
         )
         + ". Group and average values are the mean over tasks of the per-task mean and of "
-        "the per-task std, as in the paper; '(m/n tasks)' marks a method that lacks some "
+        "the per-task std, as in the paper; '(1 seed)': no std (a single seed, or a task "
+        "with one); '(m/n tasks)' marks a method that lacks some "
         "of the column's tasks; '—': not run; 'n/a': some run has no periodic evaluations."
     )
     return (
