@@ -909,6 +909,28 @@ def test_study_cells_as_jobs_failures_rerun_and_the_plain_run(tmp_path, monkeypa
     assert (out / "report" / "report.md").is_file()
 
 
+@pytest.mark.slow
+def test_study_cells_as_submitit_local_jobs(tmp_path):
+    """The submitit path for real: each cell a job in its own subprocess (submitit's local
+    executor, the Slurm executor's dry run), its result read back, equal to a plain run."""
+    pytest.importorskip("submitit")
+    from torchrl_core.pipeline import study
+
+    cfg = study.StudyConfig(**(TINY_STUDY | {"methods": ["mp1"], "demo_backend": "serial"}))
+    out = tmp_path / "study"
+    executor = make_study_executor("local", tmp_path / "jobs", timeout_min=10)
+    result = study.run_study(cfg, out, progress=False, executor=executor)
+    assert result["done"] == 1 and [c.method for c in result["cells"]] == ["mp1"]
+    logs = list((tmp_path / "jobs").rglob("*_log.out"))
+    assert logs, "submitit wrote no job logs: the cell did not run as a job"
+    by_job = result["cells"][0]
+    cell = out / "cells" / "default" / "mp1" / "reach-v3" / "seed0"
+    for p in sorted(cell.rglob("*"), reverse=True):
+        p.unlink() if p.is_file() else p.rmdir()
+    plain = study.run_study(cfg, out, progress=False)["cells"][0]
+    assert (plain.final, plain.evaluations) == (by_job.final, by_job.evaluations)
+
+
 def test_make_study_executor_kinds_and_errors(tmp_path, monkeypatch):
     pool = make_study_executor("processes", max_workers=1)
     assert pool.submit(pow, 2, 5).result() == 32
