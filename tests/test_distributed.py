@@ -839,6 +839,8 @@ TINY_STUDY = {
     },
     "final_episodes": 2,
     "final_envs": 1,
+    # the demos in the calling process (2 generation workers would each start and import torch)
+    "demo_backend": "serial",
 }
 
 
@@ -865,11 +867,6 @@ def test_study_cells_as_jobs_failures_rerun_and_the_plain_run(tmp_path, monkeypa
     cfg = study.StudyConfig(**TINY_STUDY)
     out = tmp_path / "study"
     cells = out / "cells" / "default"
-    # the demos in this process (the runner's 2 generation workers would each import torch)
-    generate = study.generate_task_datasets
-    monkeypatch.setattr(
-        study, "generate_task_datasets", lambda *a, **kw: generate(*a, **(kw | {"workers": 1}))
-    )
     # a first submission in which one job fails (a lost node): the other cell is kept
     real = study._Runner.run_cell
 
@@ -916,7 +913,7 @@ def test_study_cells_as_submitit_local_jobs(tmp_path):
     pytest.importorskip("submitit")
     from torchrl_core.pipeline import study
 
-    cfg = study.StudyConfig(**(TINY_STUDY | {"methods": ["mp1"], "demo_backend": "serial"}))
+    cfg = study.StudyConfig(**(TINY_STUDY | {"methods": ["mp1"]}))
     out = tmp_path / "study"
     executor = make_study_executor("local", tmp_path / "jobs", timeout_min=10)
     result = study.run_study(cfg, out, progress=False, executor=executor)
