@@ -13,7 +13,7 @@ in ``generate_demos``); the settings alternate (``--repeats`` times) so that mac
 not pose as a speed-up, and every repeat asserts that each backend kept the serial backend's
 episodes, bitwise. Run it on a quiet machine and say how loaded it was.
 
-    OMP_NUM_THREADS=1 python benchmarks/bench_generation_scaleout.py --ray   # ~4 minutes, 2 cores
+    OMP_NUM_THREADS=1 python benchmarks/bench_generation_scaleout.py --ray   # ~5 minutes, 2 cores
 """
 
 from __future__ import annotations
@@ -49,8 +49,8 @@ def same(a, b) -> bool:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--state-episodes", type=int, default=60)
-    parser.add_argument("--pc-episodes", type=int, default=16)
+    parser.add_argument("--state-episodes", type=int, default=200)
+    parser.add_argument("--pc-episodes", type=int, default=40)
     parser.add_argument("--ray", action="store_true", help="also 2 Ray actors")
     args = parser.parse_args()
     print(
