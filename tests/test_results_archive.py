@@ -1,0 +1,88 @@
+"""The committed study results: the kept cells are valid, agree with the committed reports, and
+survive a save / restore round trip (scripts/cell_archive.py)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from torchrl_core.pipeline.results import CellResult
+from torchrl_core.pipeline.study import _read_cell_result, load_study_config, study_cells
+
+ROOT = Path(__file__).resolve().parents[1]
+ARCHIVE = ROOT / "docs" / "results" / "cells"
+
+
+def _archive_module():
+    spec = importlib.util.spec_from_file_location("cell_archive", ROOT / "scripts/cell_archive.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _kept_cells() -> dict[str, list[CellResult]]:
+    return {
+        str(f.parent.relative_to(ARCHIVE)): [
+            CellResult.from_dict(c) for c in _read_cell_result(f)["cells"]
+        ]
+        for f in sorted(ARCHIVE.rglob("result.json"))
+    }
+
+
+@pytest.mark.parametrize("study", ["cpu", "ablation_losses"])
+def test_committed_report_matches_kept_cells(study):
+    """Every cell in a committed report is a kept cell with the same counts, and vice versa."""
+    cfg = load_study_config(study)
+    kept = _kept_cells()
+    report = json.loads((ROOT / "docs/results" / study / "results.json").read_text())
+    reported = {
+        (r["method"], r["seed"], CellResult.from_dict(r).task): CellResult.from_dict(r)
+        for r in report["cells"]
+    }
+    expected = {}
+    for cell in study_cells(cfg):
+        for c in kept.get(cell.folder, []):
+            name = cell.report_method(len(cfg.settings))
+            expected[(name, cell.seed, c.task)] = (c.evaluations, c.final)
+    assert set(expected) == set(reported)
+    for key, (evaluations, final) in expected.items():
+        assert reported[key].final == final, key
+        assert reported[key].evaluations == evaluations, key
+
+
+def test_save_restore_round_trip(tmp_path, capsys):
+    archive = _archive_module()
+    runs = tmp_path / "runs"
+    assert archive.main(["restore", "--runs", str(runs), "--archive", str(ARCHIVE)]) == 0
+    restored = sorted(p.relative_to(runs / "cells") for p in (runs / "cells").rglob("result.json"))
+    assert restored == sorted(p.relative_to(ARCHIVE) for p in ARCHIVE.rglob("result.json"))
+    assert restored, "the repository keeps no cells"
+    # saving into a fresh archive copies each cell byte for byte; a second save copies nothing
+    fresh = tmp_path / "kept"
+    assert archive.main(["save", "--runs", str(runs), "--archive", str(fresh)]) == 0
+    assert archive.main(["save", "--runs", str(runs), "--archive", str(fresh)]) == 0
+    assert f"0 cells copied to {fresh}, {len(restored)} already there" in capsys.readouterr().out
+    for rel in restored:
+        assert (fresh / rel).read_bytes() == (ARCHIVE / rel).read_bytes()
+
+
+def test_conflict_and_corrupt_cells_are_refused(tmp_path, capsys):
+    archive = _archive_module()
+    runs = tmp_path / "runs"
+    archive.main(["restore", "--runs", str(runs), "--archive", str(ARCHIVE)])
+    first = sorted((runs / "cells").rglob("result.json"))[0]
+    record = json.loads(first.read_text())
+    record["seconds"] = {"edited": 1.0}  # checksum no longer matches: refused, nothing copied
+    first.write_text(json.dumps(record))
+    with pytest.raises(Exception, match="checksum"):
+        archive.main(["save", "--runs", str(runs), "--archive", str(tmp_path / "kept")])
+    # a valid but different file on both sides is reported and left alone
+    first.write_text(
+        json.dumps(json.loads((ARCHIVE / first.relative_to(runs / "cells")).read_text()))
+    )
+    assert archive.main(["restore", "--runs", str(runs), "--archive", str(ARCHIVE)]) == 1
+    assert "conflict (left alone)" in capsys.readouterr().err
+    assert archive.main(["save", "--runs", str(tmp_path / "none")]) == 2
