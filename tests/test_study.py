@@ -135,6 +135,13 @@ def test_study_end_to_end_resume_and_kill(tmp_path, monkeypatch):
     report = (out / "report" / "report.md").read_text()
     row = "| default/mp1/reach-v3/seed0 | reach-v3 | 0 | retried | EOFError: worker 1 died |"
     assert "### Evaluation faults" in report and row in report
+    # a cell kept without stage times (rebuilt from a report) is counted, not summed as zero
+    assert "kept no stage times" not in report
+    record["seconds"] = {}
+    first[0].write_text(json.dumps(with_json_checksum(record)))
+    run_study(cfg, out, progress=False, finished_only=True)
+    report = (out / "report" / "report.md").read_text()
+    assert "none recorded (1 of the cells kept no stage times)" in report
     with pytest.raises(ValueError, match="another config"):
         run_study(StudyConfig(**(TINY | {"seeds": [1]})), out, progress=False)
 

@@ -691,7 +691,7 @@ def _print_study(result: dict) -> None:
     print(markdown_tables(summary, protocol="final"))
     print(
         f"cells {result['done']}/{result['total']}; seconds by stage: "
-        + ", ".join(f"{k} {v:.0f}" for k, v in result["seconds"].items())
+        + (", ".join(f"{k} {v:.0f}" for k, v in result["seconds"].items()) or "none recorded")
     )
     print(f"report       -> {result['report']['report']}")
 

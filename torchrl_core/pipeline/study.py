@@ -735,10 +735,12 @@ def run_study(
         _run_cells_as_jobs(runner, todo, executor, seconds)
     bar = tqdm(total=len(todo), desc=f"study {cfg.name}", unit="cell", disable=not progress)
     faults: dict[str, Any] = {}
+    untimed = 0
     for cell in todo:
         bar.set_postfix_str(cell.folder)
         results += runner.run_cell(cell)
         record = _read_cell_result(out / "cells" / cell.folder / "result.json")
+        untimed += not record["seconds"]  # a cell restored from a report keeps no stage times
         for stage, s in record["seconds"].items():
             seconds[stage] = seconds.get(stage, 0.0) + s
         if record.get("evaluation_faults"):
@@ -751,7 +753,7 @@ def run_study(
         title=f"Study {cfg.name!r}",
         paper_reference=cfg.paper_reference,
         extra_markdown=_report_header(
-            cfg, len(todo), len(cells), seconds, time.perf_counter() - start
+            cfg, len(todo), len(cells), seconds, time.perf_counter() - start, untimed
         )
         + _faults_section(faults),
     )
@@ -841,7 +843,12 @@ def _faults_section(faults: dict[str, Any]) -> str:
 
 
 def _report_header(
-    cfg: StudyConfig, done: int, total: int, seconds: dict[str, float], wall: float
+    cfg: StudyConfig,
+    done: int,
+    total: int,
+    seconds: dict[str, float],
+    wall: float,
+    untimed: int = 0,
 ) -> str:
     import platform
 
@@ -855,6 +862,7 @@ def _report_header(
         f"device {cfg.device}",
         f"- wall time of this invocation: {wall:.0f} s (cells already finished are read, not rerun)",
         "- time by stage over the cells' own runs (s): "
-        + ", ".join(f"{k} {v:.0f}" for k, v in seconds.items()),
+        + (", ".join(f"{k} {v:.0f}" for k, v in seconds.items()) or "none recorded")
+        + (f" ({untimed} of the cells kept no stage times)" if untimed else ""),
     ]
     return "\n".join(lines)
