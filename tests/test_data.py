@@ -342,3 +342,40 @@ class TestCLI:
         with pytest.raises(SystemExit):
             cli_main(["generate", "--help"])
         assert "--action-free-demos" in capsys.readouterr().out
+
+
+def test_mixed_action_free_sources(tmp_path):
+    """A mixed action-free set: the main source plus another demonstrator, on disjoint seeds,
+    each in its own folder, both read by Stage I as action-free data."""
+    from torchrl_core.data import SOURCE_SEED_STRIDE, ActionFreeSource
+    from torchrl_core.pipeline.outcome_training import (
+        OutcomeTrainingConfig,
+        _find_stage1_datasets,
+    )
+
+    extra = [
+        ActionFreeSource(2, demonstrator=DemonstratorConfig("perturbed")),
+        ActionFreeSource(0),  # an empty source writes nothing
+    ]
+    kw = {"observation": STATE, "extra_action_free": extra, "progress": False}
+    paths = generate_task_datasets("reach", tmp_path, {"action_free": 2}, **kw)
+    assert set(paths) == {"action_free", "action_free_2"}
+    main, other = read_metadata(paths["action_free"]), read_metadata(paths["action_free_2"])
+    assert main["kind"] == other["kind"] == "action_free"
+    assert other["demonstrator"]["kind"] == "perturbed" and main["demonstrator"]["kind"] == "expert"
+    assert other["seeds"][0] == SEED_OFFSETS["action_free"] + SOURCE_SEED_STRIDE
+    assert not set(main["seeds"]) & set(other["seeds"])
+    cfg = OutcomeTrainingConfig(data=[str(tmp_path)], out=str(tmp_path / "run"))
+    assert sorted(ds.root for ds in _find_stage1_datasets(cfg)) == sorted(paths.values())
+    stamp = (paths["action_free_2"] / "metadata.json").stat().st_mtime_ns
+    again = generate_task_datasets("reach", tmp_path, {"action_free": 2}, resume=True, **kw)
+    assert again == paths and (paths["action_free_2"] / "metadata.json").stat().st_mtime_ns == stamp
+    with pytest.raises(TypeError, match="ActionFreeSource items"):
+        generate_task_datasets("reach", tmp_path / "x", {}, extra_action_free=[3], progress=False)
+    with pytest.raises(ValueError, match="at most 9 extra"):
+        many = [ActionFreeSource(1)] * 10
+        generate_task_datasets("reach", tmp_path / "x", {}, extra_action_free=many, progress=False)
+    with pytest.raises(ValueError, match="more than the 100000 between two sources"):
+        big = [ActionFreeSource(40_000)]
+        generate_task_datasets("reach", tmp_path / "x", {}, extra_action_free=big, progress=False)
+    assert not (tmp_path / "x").exists()  # refused before anything was written

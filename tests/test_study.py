@@ -59,6 +59,25 @@ def test_parse_method_and_config_errors(tmp_path):
     assert len(groups.tasks) == 6 and groups.tasks[-1] == "reach-v3"
 
 
+def test_mixed_action_free_source(tmp_path):
+    """``action_free_extra`` adds an action-free source (own folder, own seeds); a study
+    without it keeps its former demo settings, hence the fingerprints of its kept cells."""
+    from torchrl_core.pipeline.study import StudySetting, _Runner
+
+    demos = {"robot": 0, "action_free": 1, "failed": 0, "max_episode_steps": 150}
+    plain = _Runner(StudyConfig(**(TINY | {"demos": demos})), tmp_path, progress=False)
+    assert "action_free_extra" not in plain.demo_settings(StudySetting())
+    extra = {"action_free_extra": [{"count": 1, "demonstrator": "perturbed"}]}
+    mixed = _Runner(StudyConfig(**(TINY | {"demos": demos | extra})), tmp_path, progress=False)
+    root, _ = mixed.demos(StudySetting())
+    assert sorted(p.name for p in (root / "reach-v3").iterdir()) == ["action_free", "action_free_2"]
+    meta = json.loads((root / "reach-v3" / "action_free_2" / "metadata.json").read_text())
+    assert meta["kind"] == "action_free" and meta["demonstrator"]["kind"] == "perturbed"
+    for bad in (3, [{"count": -1}], [{"count": 1, "demonstrator": "human"}], [{"n": 1}]):
+        with pytest.raises(ValueError, match="action_free_extra must be a list of"):
+            StudyConfig(**(TINY | {"demos": {"action_free_extra": bad}}))
+
+
 def test_shipped_configs_load_and_expand():
     sizes = {name: len(study_cells(load_study_config(name))) for name in SHIPPED_STUDIES}
     assert sizes["quickstart"] == 3  # one multi-task policy per method

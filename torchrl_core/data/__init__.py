@@ -24,6 +24,8 @@ from torchrl_core.data.external import (
 from torchrl_core.data.generation import (
     GENERATION_BACKENDS,
     SEED_OFFSETS,
+    SOURCE_SEED_STRIDE,
+    ActionFreeSource,
     DemoSpec,
     ObservationConfig,
     check_generation_backend,
@@ -55,6 +57,8 @@ __all__ = [
     "FORMAT_VERSION",
     "GENERATION_BACKENDS",
     "SEED_OFFSETS",
+    "SOURCE_SEED_STRIDE",
+    "ActionFreeSource",
     "DatasetFormatError",
     "DatasetIntegrityError",
     "verify_demo_dataset",

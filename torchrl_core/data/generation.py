@@ -27,6 +27,7 @@ import multiprocessing as mp
 import os
 import time
 from collections import deque
+from collections.abc import Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -59,6 +60,8 @@ from torchrl_core.envs.tasks import resolve_task_name, task_id
 
 __all__ = [
     "GENERATION_BACKENDS",
+    "SOURCE_SEED_STRIDE",
+    "ActionFreeSource",
     "SEED_OFFSETS",
     "DemoSpec",
     "ObservationConfig",
@@ -686,6 +689,90 @@ def default_dataset_path(root: str | os.PathLike, task: str, kind: str) -> Path:
     return Path(root) / resolve_task_name(task) / kind
 
 
+SOURCE_SEED_STRIDE = 100_000
+"""Seed distance between the action-free sources of one task: source ``i`` (``i = 1`` the main
+``action_free`` dataset, ``i >= 2`` an :class:`ActionFreeSource`) starts at
+``seed + SEED_OFFSETS["action_free"] + (i - 1) * SOURCE_SEED_STRIDE``, so no two sources share
+an episode and all stay inside the action-free seed range."""
+
+
+@dataclass(frozen=True)
+class ActionFreeSource:
+    """A further source of action-free demos of a task, beside the main ``action_free`` one.
+
+    A *mixed* action-free set (e.g. half robot views, half robot-removed views, as the paper's
+    robot / human / mixed source study) is the main source plus one of these. Stage I and
+    Stage II read every ``action_free`` dataset of a task, whatever its folder.
+
+    Attributes:
+        num_episodes: episodes to keep (>= 0).
+        demonstrator: its demonstrator (default: the expert).
+        observation: its observation settings (default: those of the main action-free demos),
+            e.g. ``remove_robot=True`` for an embodiment-free view.
+
+    Examples:
+        >>> src = ActionFreeSource(25, observation=ObservationConfig(obs=("state",)))
+        >>> src.num_episodes, src.demonstrator
+        (25, None)
+        >>> ActionFreeSource(-1)
+        Traceback (most recent call last):
+        ...
+        ValueError: ActionFreeSource.num_episodes must be an integer >= 0, got -1.
+    """
+
+    num_episodes: int
+    demonstrator: DemonstratorConfig | None = None
+    observation: ObservationConfig | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.num_episodes, int) or self.num_episodes < 0:
+            raise ValueError(
+                f"ActionFreeSource.num_episodes must be an integer >= 0, got {self.num_episodes!r}."
+            )
+
+
+def _extra_source_specs(
+    task: str,
+    sources: Sequence[ActionFreeSource],
+    main: DemoSpec | None,
+    visual: ObservationConfig,
+    seed: int,
+    max_episode_steps: int,
+) -> dict[str, DemoSpec]:
+    """``action_free_<i>`` -> the spec of source ``i`` (``i >= 2``), seeds checked disjoint."""
+    specs = {}
+    for i, src in enumerate(sources, start=2):
+        if not isinstance(src, ActionFreeSource):
+            raise TypeError(
+                f"extra_action_free must hold ActionFreeSource items, got {type(src).__name__}."
+            )
+        if src.num_episodes == 0:
+            continue
+        specs[f"action_free_{i}"] = DemoSpec(
+            task,
+            "action_free",
+            src.num_episodes,
+            seed=seed + (i - 1) * SOURCE_SEED_STRIDE,
+            observation=src.observation or visual,
+            demonstrator=src.demonstrator,
+            max_episode_steps=max_episode_steps,
+        )
+    last = len(sources) * SOURCE_SEED_STRIDE
+    if specs and last >= SEED_OFFSETS["failed"] - SEED_OFFSETS["action_free"]:
+        raise ValueError(
+            f"at most {(SEED_OFFSETS['failed'] - SEED_OFFSETS['action_free']) // SOURCE_SEED_STRIDE - 1} "
+            f"extra action-free sources, got {len(sources)}."
+        )
+    for spec in [main, *specs.values()] if specs else []:
+        if spec is not None and spec.max_attempts > SOURCE_SEED_STRIDE:
+            raise ValueError(
+                f"{spec.task}: {spec.num_episodes} action-free episodes may draw "
+                f"{spec.max_attempts} seeds, more than the {SOURCE_SEED_STRIDE} between two "
+                "sources; use fewer episodes per source."
+            )
+    return specs
+
+
 def generate_task_datasets(
     task: str,
     root: str | os.PathLike,
@@ -694,6 +781,7 @@ def generate_task_datasets(
     observation: ObservationConfig | None = None,
     demonstrators: dict[str, DemonstratorConfig] | None = None,
     action_free_observation: ObservationConfig | None = None,
+    extra_action_free: Sequence[ActionFreeSource] = (),
     seed: int = 0,
     max_episode_steps: int = 300,
     workers: int = 1,
@@ -714,13 +802,17 @@ def generate_task_datasets(
         demonstrators: demonstrator per kind (defaults: expert, expert, stopped).
         action_free_observation: observation settings of the action-free and failed demos
             (e.g. ``remove_robot=True`` for an embodiment-free view).
+        extra_action_free: further action-free sources (a mixed set), written to
+            ``<root>/<task>/action_free_2``, ``action_free_3``, ... on seeds disjoint from the
+            main source's (:data:`SOURCE_SEED_STRIDE`).
         seed, max_episode_steps, workers, backend, overwrite, progress: as in
             :func:`generate_demo_dataset`.
         resume: keep the datasets that already exist with the same settings and generate the
             others (after an interruption); an existing dataset with other settings is an error.
 
     Returns:
-        kind -> dataset path, for the kinds with a positive count.
+        kind -> dataset path, for the kinds with a positive count (``action_free_<i>`` for
+        the extra action-free sources).
 
     Raises:
         FileExistsError: a dataset to generate exists already (checked before generating
@@ -769,6 +861,10 @@ def generate_task_datasets(
         for kind, n in counts.items()
         if n > 0
     }
+    # keyed by folder name: the extra sources are action-free datasets in folders of their own
+    specs |= _extra_source_specs(
+        task, extra_action_free, specs.get("action_free"), visual, seed, max_episode_steps
+    )
     paths = {kind: default_dataset_path(root, task, kind) for kind in specs}
     todo = dict(specs)
     if resume:

@@ -40,6 +40,7 @@ from torchrl_core._io import (
     with_json_checksum,
 )
 from torchrl_core.data import (
+    ActionFreeSource,
     DemonstratorConfig,
     ObservationConfig,
     check_generation_backend,
@@ -81,7 +82,32 @@ _DEMO_DEFAULTS: dict[str, Any] = {
     "action_free_remove_robot": False,
     "max_episode_steps": 300,
 }
+# Demo keys without a default value: part of a setting (hence of fingerprints and demo folder
+# names) only where given, so adding one leaves the studies measured before it untouched.
+_DEMO_OPTIONAL = ("action_free_extra",)
+_EXTRA_SOURCE_KEYS = {"count", "demonstrator", "remove_robot"}
 _STAGE2_DEFAULTS: dict[str, Any] = {"method": "topk", "num_clusters": 8, "top_k": 3}
+
+
+def _check_extra_sources(value: Any, where: str) -> None:
+    """``action_free_extra``: a list of ``{"count", "demonstrator", "remove_robot"}``."""
+    from torchrl_core.data.demonstrators import DEMONSTRATORS
+
+    accepted = (
+        f"a list of {{'count': int >= 0, 'demonstrator': one of {list(DEMONSTRATORS)}, "
+        "'remove_robot': bool}"
+    )
+    if not isinstance(value, list):
+        raise ValueError(f"{where}: action_free_extra must be {accepted}, got {value!r}.")
+    for src in value:
+        bad = not isinstance(src, dict) or set(src) - _EXTRA_SOURCE_KEYS or "count" not in src
+        if not bad:
+            count = src["count"]
+            bad = not isinstance(count, int) or isinstance(count, bool) or count < 0
+            bad |= src.get("demonstrator", "expert") not in DEMONSTRATORS
+            bad |= not isinstance(src.get("remove_robot", False), bool)
+        if bad:
+            raise ValueError(f"{where}: action_free_extra must be {accepted}, got entry {src!r}.")
 
 
 def parse_method(method: str) -> tuple[str, str]:
@@ -154,7 +180,9 @@ class StudyConfig:
         obs: ``"state"`` or ``"point_cloud"`` (demos, encoder and policy).
         num_points: points per stored cloud (point_cloud).
         demos: demo counts and sources (``robot``, ``action_free``, ``failed``,
-            ``action_free_demonstrator``, ``action_free_remove_robot``, ``max_episode_steps``).
+            ``action_free_demonstrator``, ``action_free_remove_robot``, ``max_episode_steps``,
+            and ``action_free_extra``: further action-free sources for a mixed set, a list of
+            ``{"count", "demonstrator", "remove_robot"}``).
         stage1: :class:`~torchrl_core.pipeline.OutcomeTrainingConfig` fields.
         stage2: prototype-bank settings (``method``, ``num_clusters``, ``top_k``).
         stage3: :class:`~torchrl_core.pipeline.policy_training.PolicyTrainingConfig` fields, with
@@ -246,13 +274,17 @@ class StudyConfig:
         names = [s.name for s in self.settings]
         if len(set(names)) != len(names):
             raise ValueError(f"setting names must be unique, got {names}.")
-        unknown = set(self.demos) - set(_DEMO_DEFAULTS)
+        accepted = sorted([*_DEMO_DEFAULTS, *_DEMO_OPTIONAL])
+        unknown = set(self.demos) - set(accepted)
         for s in self.settings:
-            unknown |= set(s.demos) - set(_DEMO_DEFAULTS)
+            unknown |= set(s.demos) - set(accepted)
         if unknown:
-            raise ValueError(
-                f"unknown demo setting(s) {sorted(unknown)}; accepted: {sorted(_DEMO_DEFAULTS)}."
-            )
+            raise ValueError(f"unknown demo setting(s) {sorted(unknown)}; accepted: {accepted}.")
+        for where, demos in [("demos", self.demos)] + [
+            (f"setting {s.name!r}", s.demos) for s in self.settings
+        ]:
+            if "action_free_extra" in demos:
+                _check_extra_sources(demos["action_free_extra"], where)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -390,6 +422,18 @@ class _Runner:
             obs=obs, num_points=self.cfg.num_points, remove_robot=d["action_free_remove_robot"]
         )
         counts = {k: int(d[k]) for k in ("robot", "action_free", "failed")}
+        extra = [
+            ActionFreeSource(
+                src["count"],
+                demonstrator=DemonstratorConfig(kind=src.get("demonstrator", "expert")),
+                observation=ObservationConfig(
+                    obs=obs,
+                    num_points=self.cfg.num_points,
+                    remove_robot=src.get("remove_robot", False),
+                ),
+            )
+            for src in d.get("action_free_extra", [])
+        ]
         for task in self.cfg.tasks:
             generate_task_datasets(
                 task,
@@ -397,6 +441,7 @@ class _Runner:
                 counts,
                 observation=observation,
                 action_free_observation=visual,
+                extra_action_free=extra,
                 demonstrators={
                     "action_free": DemonstratorConfig(kind=d["action_free_demonstrator"])
                 },
