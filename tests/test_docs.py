@@ -14,7 +14,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).parents[1]
-PAGES = sorted([ROOT / "README.md", *(ROOT / "docs").rglob("*.md"), ROOT / "benchmarks" / "README.md"])
+PAGES = sorted(
+    [ROOT / "README.md", *(ROOT / "docs").rglob("*.md"), ROOT / "benchmarks" / "README.md"]
+)
 PAGES = [p for p in PAGES if "_build" not in p.parts]
 PACKAGES = ["envs", "data", "modules", "objectives", "transforms", "prototypes", "pipeline"]
 # Exceptions are documented by the errors that raise them.

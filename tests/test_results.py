@@ -341,9 +341,10 @@ def test_write_report_files_and_round_trip(tmp_path, cells):
         paper_reference=reference,
         extra_markdown="Run with `make eval`.",
     )
-    assert set(paths) == {"results", "report", "plot"}
+    assert set(paths) == {"results", "report", "plot", "final_plot"}
     assert all(p.is_file() for p in paths.values())
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [
+        "final_success.png",
         "report.md",
         "results.json",
         "training_curves.png",
@@ -365,6 +366,7 @@ def test_write_report_files_and_round_trip(tmp_path, cells):
     assert report.count("| dp3: paper (reported) | 91.0 | — | 81.5 ± 2.2 |") == 2
     assert "| dp3 | 70.0 ± 30.0 | 50.0 ± 17.3 | 60.0 ± 23.7 |" in report
     assert "![training curves](training_curves.png)" in report
+    assert "![final success per method](final_success.png)" in report
     assert report.rstrip().endswith("Run with `make eval`.")
 
 
@@ -395,7 +397,33 @@ def test_failed_write_keeps_the_old_file(tmp_path, cells, monkeypatch):
         write_report(cells, tmp_path, title="second")
     assert paths["report"].read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "final_success.png",
         "report.md",
         "results.json",
         "training_curves.png",
     ]
+
+
+def _png_size(path) -> tuple[int, int]:
+    header = path.read_bytes()[:24]
+    assert header[:8] == b"\x89PNG\r\n\x1a\n"
+    return int.from_bytes(header[16:20], "big"), int.from_bytes(header[20:24], "big")
+
+
+def test_final_success_plot_has_a_panel_per_group_and_the_average(tmp_path, cells):
+    """One panel per difficulty group present, plus the average when there are several; one
+    bar row per method (the figure grows with both)."""
+    one_group = [c for c in cells if R.task_group(c["task"]) == "easy"]
+    assert one_group and len(one_group) < len(cells)
+    groups = {R.task_group(c["task"]) for c in cells}
+    small = R.plot_final_success(summarise(one_group), tmp_path / "one.png")
+    full = R.plot_final_success(
+        summarise(cells), tmp_path / "all.png", paper_reference={"DP3": {"easy": 91.0}}
+    )
+    (w1, _), (w2, _) = _png_size(small), _png_size(full)
+    assert round(w2 / w1) == len(groups) + 1  # a panel per group, plus the average
+    with pytest.raises(ValueError, match="neither a difficulty group"):
+        R.plot_final_success(
+            summarise(cells), tmp_path / "x.png", paper_reference={"dp3": {"x": 1}}
+        )
+    assert not (tmp_path / "x.png").exists()

@@ -44,6 +44,7 @@ __all__ = [
     "CellResult",
     "markdown_tables",
     "mean_std",
+    "plot_final_success",
     "plot_training_curves",
     "read_results",
     "summarise",
@@ -781,6 +782,97 @@ def plot_training_curves(
     return _atomic_write_bytes(Path(path), buffer.getvalue())
 
 
+def _panel_entries(summary: Mapping[str, Any]) -> list[tuple[str, str, dict[str, Any]]]:
+    """(panel title, reference key, {method: aggregate entry}) per group present, then the
+    average when there is more than one group."""
+    panels = [
+        (DIFFICULTY_GROUPS[g], g, entries) for g, entries in summary["per_group"].items() if entries
+    ]
+    if len(panels) != 1:
+        panels.append((f"Average ({len(summary['tasks'])} tasks)", "average", summary["average"]))
+    return panels
+
+
+def plot_final_success(
+    summary: Mapping[str, Any],
+    path: str | os.PathLike,
+    *,
+    paper_reference: Mapping[str, Mapping[str, Any]] | None = None,
+) -> Path:
+    """Table 1 as a picture: final-checkpoint success per method, one panel per difficulty
+    group and one for the average, with the pooled 95% (Wilson) interval as a whisker and the
+    paper's reported value, where given, as a black diamond. Written atomically as PNG.
+
+    Args:
+        summary: a :func:`summarise` dict.
+        path: the PNG to write.
+        paper_reference: as in :func:`write_report`.
+
+    Examples:
+        >>> import shutil, tempfile, pathlib
+        >>> cells = [{"task": "reach", "method": m, "seed": 0, "evaluations": [],
+        ...           "final": {"successes": n, "episodes": 20}} for m, n in [("a", 9), ("b", 14)]]
+        >>> folder = pathlib.Path(tempfile.mkdtemp())
+        >>> out = plot_final_success(summarise(cells), folder / "f.png",
+        ...                          paper_reference={"b": {"Easy": 80.0}})
+        >>> out.read_bytes()[:4] == b"\\x89PNG"
+        True
+        >>> shutil.rmtree(folder)
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
+
+    reference = _normalise_reference(paper_reference)
+    methods = list(summary["methods"])
+    panels = _panel_entries(summary)
+    marked = False
+    fig = Figure(figsize=(3.6 * len(panels), 0.9 + 0.38 * len(methods)))
+    FigureCanvasAgg(fig)
+    for i, (title, key, entries) in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), i + 1)
+        rows = [m for m in methods if m in entries]
+        means = [100 * entries[m]["final"]["mean"] for m in rows]
+        lows = [100 * entries[m]["final"]["ci_low"] for m in rows]
+        highs = [100 * entries[m]["final"]["ci_high"] for m in rows]
+        y = list(range(len(rows)))
+        ax.barh(y, means, color=[f"C{methods.index(m) % 10}" for m in rows], alpha=0.8)
+        ax.errorbar(
+            means,
+            y,
+            xerr=[
+                [m - lo for m, lo in zip(means, lows, strict=True)],
+                [hi - m for m, hi in zip(means, highs, strict=True)],
+            ],
+            fmt="none",
+            ecolor="black",
+            capsize=2,
+            linewidth=0.8,
+        )
+        for j, m in enumerate(rows):
+            ax.text(1, j, f"{means[j]:.1f}", va="center", fontsize=7, color="white")
+            paper = reference.get(m.lower(), ("", {}))[1].get(key)
+            if paper is not None:
+                ax.plot(float(paper.split()[0]), j, "D", color="black", markersize=4)
+                marked = True
+        ax.set_yticks(y, rows if i == 0 else [""] * len(rows), fontsize=8)
+        ax.invert_yaxis()
+        ax.set_xlim(0, 100)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("final success (%)")
+        ax.grid(axis="x", alpha=0.3)
+    # one legend for the figure, below the panels, where it hides no bar
+    rect = (0.0, 0.0, 1.0, 1.0)
+    if marked:
+        diamond = Line2D([], [], marker="D", color="black", linestyle="none", markersize=4)
+        fig.legend([diamond], ["paper (reported)"], loc="lower center", fontsize=7, frameon=False)
+        rect = (0.0, 0.06, 1.0, 1.0)
+    fig.tight_layout(rect=rect)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=120)
+    return _atomic_write_bytes(Path(path), buffer.getvalue())
+
+
 def read_results(path: str | os.PathLike) -> tuple[list[CellResult], dict[str, Any]]:
     """Reads a ``results.json`` written by :func:`write_report`: validated cells and summary.
 
@@ -824,8 +916,9 @@ def write_report(
     level: float = 0.95,
 ) -> dict[str, Path]:
     """Writes ``results.json`` (cells + summary), ``report.md`` (both protocols' tables and
-    definitions, the paper's numbers beside ours when ``paper_reference`` is given) and
-    ``training_curves.png`` into ``out_dir``, each atomically.
+    definitions, the paper's numbers beside ours when ``paper_reference`` is given),
+    ``final_success.png`` (:func:`plot_final_success`) and ``training_curves.png`` into
+    ``out_dir``, each atomically.
 
     Args:
         cells: evaluation records (:class:`CellResult` or their dicts).
@@ -838,7 +931,7 @@ def write_report(
         k, level: top-k of the DP3 protocol and Wilson interval level.
 
     Returns:
-        ``{"results": ..., "report": ..., "plot": ...}`` paths.
+        ``{"results": ..., "report": ..., "plot": ..., "final_plot": ...}`` paths.
 
     Examples:
         >>> import shutil, tempfile
@@ -847,7 +940,7 @@ def write_report(
         ...           "final": {"successes": 8, "episodes": 10}}]
         >>> paths = write_report(cells, tempfile.mkdtemp(), title="demo")
         >>> sorted(p.name for p in paths.values())
-        ['report.md', 'results.json', 'training_curves.png']
+        ['final_success.png', 'report.md', 'results.json', 'training_curves.png']
         >>> shutil.rmtree(paths["report"].parent)
     """
     cell_list = [_as_cell(c) for c in cells]
@@ -867,6 +960,9 @@ def write_report(
         out / "results.json", (json.dumps(results, indent=1) + "\n").encode()
     )
     plot_path = plot_training_curves(cell_list, out / "training_curves.png")
+    bars_path = plot_final_success(
+        summary, out / "final_success.png", paper_reference=paper_reference
+    )
 
     seeds = sorted({c.seed for c in cell_list})
     parts = [
@@ -892,10 +988,16 @@ def write_report(
         markdown_tables(summary, "dp3", paper_reference=paper_reference),
         "## Final-checkpoint protocol (honest)\n",
         markdown_tables(summary, "final", paper_reference=paper_reference),
+        f"![final success per method]({bars_path.name})\n",
         "## Training curves\n",
         f"![training curves]({plot_path.name})\n",
     ]
     if extra_markdown:
         parts.append(extra_markdown.rstrip() + "\n")
     report_path = _atomic_write_bytes(out / "report.md", "\n".join(parts).encode())
-    return {"results": results_path, "report": report_path, "plot": plot_path}
+    return {
+        "results": results_path,
+        "report": report_path,
+        "plot": plot_path,
+        "final_plot": bars_path,
+    }
