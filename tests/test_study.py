@@ -78,6 +78,38 @@ def test_mixed_action_free_source(tmp_path):
             StudyConfig(**(TINY | {"demos": {"action_free_extra": bad}}))
 
 
+def test_demo_count_sweep_section(tmp_path):
+    """A study whose settings differ only in a demo count gets a Figure-5 plot and table."""
+    from torchrl_core.pipeline.results import CellResult
+    from torchrl_core.pipeline.study import _Runner, _sweep_section
+
+    rows = [
+        {
+            "name": f"af{n}",
+            "demos": {"action_free": n},
+            **({} if n == 4 else {"methods": ["mp1+core"]}),
+        }
+        for n in (2, 4, 8)
+    ]
+    cfg = StudyConfig(**(TINY | {"settings": rows}))
+    runner = _Runner(cfg, tmp_path, progress=False)
+    by_cell = []
+    for cell in study_cells(cfg):
+        n = cell.setting.demos["action_free"]
+        final = {"successes": n if cell.method == "mp1+core" else 1, "episodes": 10}
+        by_cell.append((cell, [CellResult("reach", cell.report_method(3), 0, final=final)]))
+    text = _sweep_section(runner, by_cell, tmp_path)
+    assert "![success vs action-free demos per task](sweep.png)" in text
+    assert "| mp1+core | 20.0 | 40.0 | 80.0 |" in text
+    assert "| mp1 | — | 10.0 | — |" in text  # measured at one setting: a dashed baseline
+    assert (tmp_path / "sweep.png").read_bytes()[:4] == b"\x89PNG"
+    # settings that differ in a non-number (a demonstrator) are not a sweep
+    other = [{"name": k, "demos": {"action_free_demonstrator": k}} for k in ("expert", "perturbed")]
+    other.append({"name": "third", "demos": {"action_free_demonstrator": "stopped"}})
+    runner = _Runner(StudyConfig(**(TINY | {"settings": other})), tmp_path, progress=False)
+    assert _sweep_section(runner, by_cell, tmp_path / "none") == ""
+
+
 def test_shipped_configs_load_and_expand():
     sizes = {name: len(study_cells(load_study_config(name))) for name in SHIPPED_STUDIES}
     assert sizes["quickstart"] == 3  # one multi-task policy per method

@@ -45,6 +45,7 @@ __all__ = [
     "markdown_tables",
     "mean_std",
     "plot_final_success",
+    "plot_success_sweep",
     "plot_training_curves",
     "read_results",
     "summarise",
@@ -868,6 +869,76 @@ def plot_final_success(
         fig.legend([diamond], ["paper (reported)"], loc="lower center", fontsize=7, frameon=False)
         rect = (0.0, 0.06, 1.0, 1.0)
     fig.tight_layout(rect=rect)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=120)
+    return _atomic_write_bytes(Path(path), buffer.getvalue())
+
+
+def plot_success_sweep(
+    series: Mapping[str, Sequence[tuple[float, float, float, float]]],
+    path: str | os.PathLike,
+    *,
+    xlabel: str,
+    baselines: Mapping[str, tuple[float, float, float]] | None = None,
+) -> Path:
+    """Figure-5-like: final success vs a swept setting (e.g. the number of action-free demos).
+
+    Args:
+        series: method -> ``(x, mean, ci_low, ci_high)`` points (rates in [0, 1]); a line with
+            a shaded interval each, on a log x axis when the x values span 10x or more.
+        path: the PNG to write (atomically).
+        xlabel: what is swept.
+        baselines: method -> ``(mean, ci_low, ci_high)`` of methods measured at one setting
+            only (e.g. the backbone alone): dashed horizontal lines.
+
+    Examples:
+        >>> import shutil, tempfile, pathlib
+        >>> folder = pathlib.Path(tempfile.mkdtemp())
+        >>> out = plot_success_sweep({"mp1+core": [(5, .4, .3, .5), (50, .6, .5, .7)]},
+        ...                          folder / "s.png", xlabel="action-free demos",
+        ...                          baselines={"mp1": (.35, .25, .45)})
+        >>> out.read_bytes()[:4] == b"\\x89PNG"
+        True
+        >>> plot_success_sweep({}, folder / "t.png", xlabel="x")
+        Traceback (most recent call last):
+        ...
+        ValueError: plot_success_sweep needs at least one series with a point, got none
+        >>> shutil.rmtree(folder)
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    lines = {m: sorted(points) for m, points in series.items() if points}
+    if not lines:
+        raise ValueError("plot_success_sweep needs at least one series with a point, got none")
+    fig = Figure(figsize=(5.0, 3.4))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    xs = [p[0] for points in lines.values() for p in points]
+    for i, (method, points) in enumerate(lines.items()):
+        x = [p[0] for p in points]
+        ax.plot(x, [100 * p[1] for p in points], marker="o", color=f"C{i % 10}", label=method)
+        ax.fill_between(
+            x,
+            [100 * p[2] for p in points],
+            [100 * p[3] for p in points],
+            color=f"C{i % 10}",
+            alpha=0.15,
+            linewidth=0,
+        )
+    for j, (method, (mean, lo, hi)) in enumerate((baselines or {}).items()):
+        colour = f"C{(len(lines) + j) % 10}"
+        ax.axhline(100 * mean, color=colour, linestyle="--", linewidth=1, label=method)
+        ax.axhspan(100 * lo, 100 * hi, color=colour, alpha=0.08, linewidth=0)
+    if min(xs) > 0 and max(xs) >= 10 * min(xs):
+        ax.set_xscale("log")
+    ax.set_xticks(sorted(set(xs)), [f"{x:g}" for x in sorted(set(xs))])
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("final success (%)")
+    ax.set_ylim(-2, 102)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=120)
     return _atomic_write_bytes(Path(path), buffer.getvalue())

@@ -781,9 +781,11 @@ def run_study(
     bar = tqdm(total=len(todo), desc=f"study {cfg.name}", unit="cell", disable=not progress)
     faults: dict[str, Any] = {}
     untimed = 0
+    by_cell: list[tuple[StudyCell, list[CellResult]]] = []
     for cell in todo:
         bar.set_postfix_str(cell.folder)
-        results += runner.run_cell(cell)
+        by_cell.append((cell, runner.run_cell(cell)))
+        results += by_cell[-1][1]
         record = _read_cell_result(out / "cells" / cell.folder / "result.json")
         untimed += not record["seconds"]  # a cell restored from a report keeps no stage times
         for stage, s in record["seconds"].items():
@@ -800,7 +802,8 @@ def run_study(
         extra_markdown=_report_header(
             cfg, len(todo), len(cells), seconds, time.perf_counter() - start, untimed
         )
-        + _faults_section(faults),
+        + _faults_section(faults)
+        + _sweep_section(runner, by_cell, report_dir),
     )
     torchrl_logger.info(f"study {cfg.name}: {len(todo)}/{len(cells)} cells -> {report['report']}")
     return {
@@ -863,6 +866,58 @@ def _study_files(cfg: StudyConfig, out: Path) -> tuple[Path, Path]:
     if not home.is_file() or json.loads(home.read_text()).get("name") == cfg.name:
         return home, out / "report"
     return out / "studies" / f"{cfg.name}.json", out / f"report-{cfg.name}"
+
+
+def _demo_sweep(runner: _Runner) -> str | None:
+    """The demo count the settings sweep (e.g. ``action_free`` in Figure 5), if they differ in
+    exactly one demo setting and it is a number in every setting."""
+    settings = [runner.demo_settings(s) for s in runner.cfg.settings]
+    if len(settings) < 3:
+        return None
+    keys = {k for d in settings for k in d if len({json.dumps(x.get(k)) for x in settings}) > 1}
+    if len(keys) != 1:
+        return None
+    key = keys.pop()
+    values = [d.get(key) for d in settings]
+    numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+    return key if numeric else None
+
+
+def _sweep_section(
+    runner: _Runner, by_cell: list[tuple[StudyCell, list[CellResult]]], report_dir: Path
+) -> str:
+    """Figure 5: success vs the swept demo count (plot + table); empty when nothing is swept."""
+    from torchrl_core.pipeline.results import plot_success_sweep, summarise
+
+    key = _demo_sweep(runner)
+    if key is None or not by_cell:
+        return ""
+    points: dict[str, dict[float, tuple[float, float, float]]] = {}
+    for cell, cells in by_cell:
+        x = runner.demo_settings(cell.setting)[key]
+        entry = summarise(cells)["average"][cells[0].method]["final"]
+        points.setdefault(cell.method, {})[x] = (
+            entry["mean"],
+            entry["ci_low"],
+            entry["ci_high"],
+        )
+    series = {m: [(x, *v) for x, v in p.items()] for m, p in points.items() if len(p) > 1}
+    baselines = {  # methods measured at one setting only (e.g. the backbone alone)
+        f"{m} (at {key}={x:g})": v for m, p in points.items() if len(p) == 1 for x, v in p.items()
+    }
+    if not series:
+        return ""
+    label = key.replace("_", "-") + " demos per task"
+    plot = plot_success_sweep(series, report_dir / "sweep.png", xlabel=label, baselines=baselines)
+    xs = sorted({x for p in points.values() for x in p})
+    lines = ["", "", f"### Success vs {label}", "", f"![success vs {label}]({plot.name})", ""]
+    lines += ["| method | " + " | ".join(f"{x:g}" for x in xs) + " |"]
+    lines += ["|---|" + "---|" * len(xs)]
+    for m, p in points.items():
+        cells = [f"{100 * p[x][0]:.1f}" if x in p else "—" for x in xs]
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    lines += ["", "Final-checkpoint success (%), average over the study's tasks."]
+    return "\n".join(lines)
 
 
 def _faults_section(faults: dict[str, Any]) -> str:
