@@ -427,3 +427,32 @@ def test_final_success_plot_has_a_panel_per_group_and_the_average(tmp_path, cell
             summarise(cells), tmp_path / "x.png", paper_reference={"dp3": {"x": 1}}
         )
     assert not (tmp_path / "x.png").exists()
+
+
+def test_paired_difference_against_hand_computed_values():
+    # per task (b - a): +0.3, -0.1, +0.1 -> mean 0.1, sample std 0.2, t(0.975, 2) = 4.302653
+    rows = [("reach", 5, 8), ("push", 6, 5), ("assembly", 2, 3)]
+    cells = [_cell(t, "dp3", 0, [], a, final_episodes=10) for t, a, _ in rows]
+    cells += [_cell(t, "dp3+core", 0, [], b, final_episodes=10) for t, _, b in rows]
+    cells += [_cell("reach", "dp3+text", 0, [], 9, final_episodes=10)]
+    summary = summarise(cells)
+    d = R.paired_difference(summary, "dp3", "dp3+core")
+    half = 4.302653 * 0.2 / 3**0.5
+    assert d["mean"] == pytest.approx(0.1)
+    assert (d["ci_low"], d["ci_high"]) == (pytest.approx(0.1 - half), pytest.approx(0.1 + half))
+    assert (d["wins"], d["losses"], d["ties"], d["num_tasks"]) == (2, 1, 0, 3)
+    one = R.paired_difference(summary, "dp3+text", "dp3+core")  # one shared task: no interval
+    assert one["num_tasks"] == 1 and one["mean"] == pytest.approx(-0.1) and one["ci_low"] is None
+    with pytest.raises(ValueError, match="not in the summary"):
+        R.paired_difference(summary, "dp3", "mp1")
+    pairs = R.default_comparisons(summary["methods"])
+    assert pairs == [("dp3", "dp3+core"), ("dp3+text", "dp3+core")]
+    assert R.default_comparisons(["mp1", "mp1+core", "mp1+core [w/o L_ttg]", "dp3"]) == [
+        ("mp1", "mp1+core"),
+        ("mp1+core", "mp1+core [w/o L_ttg]"),
+    ]
+
+
+def test_report_lists_paired_differences(tmp_path, cells):
+    report = write_report(cells, tmp_path, title="t")["report"].read_text()
+    assert "## Paired differences" in report and "| dp3+core − dp3 |" in report

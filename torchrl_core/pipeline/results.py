@@ -44,6 +44,8 @@ __all__ = [
     "CellResult",
     "markdown_tables",
     "mean_std",
+    "default_comparisons",
+    "paired_difference",
     "plot_final_success",
     "plot_success_sweep",
     "plot_training_curves",
@@ -467,6 +469,112 @@ def summarise(
         "per_group": per_group,
         "average": average,
     }
+
+
+def paired_difference(
+    summary: Mapping[str, Any], a: str, b: str, *, level: float = 0.95
+) -> dict[str, Any]:
+    """How much method ``b`` beats method ``a``, paired by task (final-checkpoint protocol).
+
+    For every task both methods have, ``d_i`` is ``b``'s final success rate minus ``a``'s
+    (each the mean over its seeds). Returned: the mean of ``d_i`` (which equals the difference
+    of the two tables' averages when both cover the same tasks), a Student-t interval over
+    tasks (it counts task-to-task variation, the larger uncertainty here, not episode noise),
+    and how many tasks ``b`` wins, loses and ties.
+
+    Returns:
+        ``{"a", "b", "tasks", "num_tasks", "mean", "ci_low", "ci_high", "wins", "losses",
+        "ties", "per_task"}`` (rates in [-1, 1]; the interval is ``None`` for one task).
+
+    Raises:
+        ValueError: a method not in the summary, or no task that both have.
+
+    Examples:
+        >>> cells = [{"task": t, "method": m, "seed": 0, "evaluations": [],
+        ...           "final": {"successes": n, "episodes": 10}}
+        ...          for t, m, n in [("reach", "dp3", 5), ("reach", "dp3+core", 7),
+        ...                          ("push", "dp3", 4), ("push", "dp3+core", 4)]]
+        >>> d = paired_difference(summarise(cells), "dp3", "dp3+core")
+        >>> round(d["mean"], 3), d["wins"], d["ties"], d["num_tasks"]
+        (0.1, 1, 1, 2)
+    """
+    for m in (a, b):
+        if m not in summary["methods"]:
+            raise ValueError(f"method {m!r} is not in the summary; accepted: {summary['methods']}")
+    per_task = {
+        t: entry[b]["final"]["mean"] - entry[a]["final"]["mean"]
+        for t, entry in summary["per_task"].items()
+        if a in entry and b in entry
+    }
+    if not per_task:
+        raise ValueError(f"methods {a!r} and {b!r} share no task")
+    diffs = list(per_task.values())
+    mean = statistics.fmean(diffs)
+    lo = hi = None
+    if len(diffs) > 1:
+        from scipy.stats import t as student_t
+
+        half = student_t.ppf(0.5 + level / 2, len(diffs) - 1) * statistics.stdev(diffs)
+        lo, hi = mean - half / math.sqrt(len(diffs)), mean + half / math.sqrt(len(diffs))
+    return {
+        "a": a,
+        "b": b,
+        "tasks": list(per_task),
+        "num_tasks": len(diffs),
+        "mean": mean,
+        "ci_low": lo,
+        "ci_high": hi,
+        "wins": sum(d > 0 for d in diffs),
+        "losses": sum(d < 0 for d in diffs),
+        "ties": sum(d == 0 for d in diffs),
+        "per_task": per_task,
+    }
+
+
+def default_comparisons(methods: Sequence[str]) -> list[tuple[str, str]]:
+    """The pairs a report compares: ``(x, x+core)`` and ``(x+text, x+core)`` for each
+    backbone ``x``, then each other variant of ``x`` (an ablation row) against ``x+core``.
+
+    Examples:
+        >>> default_comparisons(["dp3", "dp3+text", "dp3+core", "mp1+core", "mp1+no_z_goal"])
+        [('dp3', 'dp3+core'), ('dp3+text', 'dp3+core'), ('mp1+core', 'mp1+no_z_goal')]
+    """
+    pairs = []
+    for core in [m for m in methods if m.endswith("+core")]:
+        base = core[: -len("+core")]
+        pairs += [(ref, core) for ref in (base, f"{base}+text") if ref in methods]
+        pairs += [
+            (core, m)
+            for m in methods
+            if m.startswith(f"{base}+") and m not in (core, f"{base}+text")
+        ]
+    return pairs
+
+
+def _differences_table(summary: Mapping[str, Any], pairs: Sequence[tuple[str, str]]) -> str:
+    rows = []
+    for a, b in pairs:
+        d = paired_difference(summary, a, b, level=summary["level"])
+        ci = (
+            "—" if d["ci_low"] is None else f"[{100 * d['ci_low']:+.1f}, {100 * d['ci_high']:+.1f}]"
+        )
+        rows.append(
+            [
+                f"{b} − {a}",
+                f"{100 * d['mean']:+.1f}",
+                ci,
+                f"{d['wins']} / {d['losses']} / {d['ties']}",
+                str(d["num_tasks"]),
+            ]
+        )
+    header = [
+        "difference",
+        "mean (points)",
+        f"{summary['level']:.0%} CI over tasks",
+        "tasks won / lost / tied",
+        "tasks",
+    ]
+    return _table(header, rows)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1060,6 +1168,18 @@ def write_report(
         "## Final-checkpoint protocol (honest)\n",
         markdown_tables(summary, "final", paper_reference=paper_reference),
         f"![final success per method]({bars_path.name})\n",
+    ]
+    pairs = default_comparisons(summary["methods"])
+    if pairs:
+        parts += [
+            "## Paired differences (final-checkpoint protocol)\n",
+            "Per task, the second method's final success minus the first's (each averaged "
+            "over its seeds), then the mean over tasks with a Student-t interval over tasks: "
+            "an interval that contains 0 means the difference is not resolved at this "
+            "number of tasks.\n",
+            _differences_table(summary, pairs) + "\n",
+        ]
+    parts += [
         "## Training curves\n",
         f"![training curves]({plot_path.name})\n",
     ]
