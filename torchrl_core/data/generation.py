@@ -740,6 +740,10 @@ def _extra_source_specs(
     max_episode_steps: int,
 ) -> dict[str, DemoSpec]:
     """``action_free_<i>`` -> the spec of source ``i`` (``i >= 2``), seeds checked disjoint."""
+    # every source must start below the failed demos' seeds
+    most = (SEED_OFFSETS["failed"] - SEED_OFFSETS["action_free"]) // SOURCE_SEED_STRIDE - 1
+    if len(sources) > most:
+        raise ValueError(f"at most {most} extra action-free sources, got {len(sources)}.")
     specs = {}
     for i, src in enumerate(sources, start=2):
         if not isinstance(src, ActionFreeSource):
@@ -756,12 +760,6 @@ def _extra_source_specs(
             observation=src.observation or visual,
             demonstrator=src.demonstrator,
             max_episode_steps=max_episode_steps,
-        )
-    last = len(sources) * SOURCE_SEED_STRIDE
-    if specs and last >= SEED_OFFSETS["failed"] - SEED_OFFSETS["action_free"]:
-        raise ValueError(
-            f"at most {(SEED_OFFSETS['failed'] - SEED_OFFSETS['action_free']) // SOURCE_SEED_STRIDE - 1} "
-            f"extra action-free sources, got {len(sources)}."
         )
     for spec in [main, *specs.values()] if specs else []:
         if spec is not None and spec.max_attempts > SOURCE_SEED_STRIDE:
