@@ -142,6 +142,8 @@ def test_stage3_killed_and_resumed_matches_uninterrupted(demos, tmp_path):
     assert [e["tasks"] for e in got] == [e["tasks"] for e in ref]
 
 
+# ~100 s: in CI's slow step (the default run keeps the in-process kill of test_study.py)
+@pytest.mark.slow
 def test_study_killed_and_rerun_matches_uninterrupted(tmp_path):
     from test_study import TINY
 
