@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Rebuilds the committed study reports (docs/results/<study>/) from the finished cells of runs/cpu
+# and keeps those cells (docs/results/cells/): run after cells finish, then commit docs/results.
+# Runs nothing new (--finished-only). Usage: bash scripts/update_results.sh [study ...]
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+PY="${PYTHON:-.venv/bin/python}"
+"$PY" scripts/cell_archive.py save
+for study in "${@:-cpu ablation_losses}"; do
+  for name in $study; do
+    "$PY" -m torchrl_core.cli study --config "$name" --out runs/cpu --finished-only --no-progress > /dev/null
+    report=runs/cpu/report-"$name"; [ "$name" = cpu ] && report=runs/cpu/report
+    mkdir -p docs/results/"$name"
+    cp "$report"/report.md "$report"/results.json "$report"/*.png docs/results/"$name"/
+    chmod 644 docs/results/"$name"/*
+    echo "[results] docs/results/$name <- $report"
+  done
+done
