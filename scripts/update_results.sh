@@ -7,13 +7,14 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 PY="${PYTHON:-.venv/bin/python}"
 "$PY" scripts/cell_archive.py save
-for study in "${@:-cpu ablation_losses}"; do
-  for name in $study; do
-    "$PY" -m torchrl_core.cli study --config "$name" --out runs/cpu --finished-only --no-progress > /dev/null
-    report=runs/cpu/report-"$name"; [ "$name" = cpu ] && report=runs/cpu/report
-    mkdir -p docs/results/"$name"
-    cp "$report"/report.md "$report"/results.json "$report"/*.png docs/results/"$name"/
-    chmod 644 docs/results/"$name"/*
-    echo "[results] docs/results/$name <- $report"
-  done
+studies=("$@")
+[ ${#studies[@]} -eq 0 ] && studies=(cpu ablation_losses)
+for name in "${studies[@]}"; do
+  "$PY" -m torchrl_core.cli study --config "$name" --out runs/cpu --finished-only --no-progress > /dev/null
+  # the folder's first study (cpu) keeps report/, the others report-<name>/ (study._study_files)
+  report=runs/cpu/report-"$name"; [ "$name" = cpu ] && report=runs/cpu/report
+  mkdir -p docs/results/"$name"
+  cp "$report"/report.md "$report"/results.json "$report"/*.png docs/results/"$name"/
+  chmod 644 docs/results/"$name"/*
+  echo "[results] docs/results/$name <- $report"
 done

@@ -914,8 +914,8 @@ def _sweep_section(
     lines += ["| method | " + " | ".join(f"{x:g}" for x in xs) + " |"]
     lines += ["|---|" + "---|" * len(xs)]
     for m, p in points.items():
-        cells = [f"{100 * p[x][0]:.1f}" if x in p else "—" for x in xs]
-        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+        row = [f"{100 * p[x][0]:.1f}" if x in p else "—" for x in xs]
+        lines.append(f"| {m} | " + " | ".join(row) + " |")
     lines += ["", "Final-checkpoint success (%), average over the study's tasks."]
     return "\n".join(lines)
 
