@@ -32,7 +32,19 @@ def _kept_cells() -> dict[str, list[CellResult]]:
     }
 
 
-@pytest.mark.parametrize("study", ["cpu", "ablation_losses"])
+# every committed study report; the quickstart's report is not made of kept cells
+COMMITTED_STUDIES = sorted(
+    p.parent.name
+    for p in (ROOT / "docs" / "results").glob("*/results.json")
+    if p.parent.name != "quickstart"
+)
+
+
+def test_the_main_studies_are_committed():
+    assert {"cpu", "ablation_losses"} <= set(COMMITTED_STUDIES)
+
+
+@pytest.mark.parametrize("study", COMMITTED_STUDIES)
 def test_committed_report_matches_kept_cells(study):
     """Every cell in a committed report is a kept cell with the same counts, and vice versa."""
     cfg = load_study_config(study)
