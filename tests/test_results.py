@@ -456,3 +456,26 @@ def test_paired_difference_against_hand_computed_values():
 def test_report_lists_paired_differences(tmp_path, cells):
     report = write_report(cells, tmp_path, title="t")["report"].read_text()
     assert "## Paired differences" in report and "| dp3+core − dp3 |" in report
+
+
+def test_report_lists_requested_comparisons(tmp_path):
+    """Rows that are settings of one method (an ablation) are compared when asked."""
+    rows = [
+        _cell(t, m, 0, [5], n)
+        for t, m, n in [
+            ("reach", "mp1+core [top-K]", 60),
+            ("reach", "mp1+core [mean]", 70),
+            ("push", "mp1+core [top-K]", 40),
+            ("push", "mp1+core [mean]", 40),
+        ]
+    ]
+    assert (
+        "## Paired differences"
+        not in write_report(rows, tmp_path / "a", title="t")["report"].read_text()
+    )
+    pair = ("mp1+core [top-K]", "mp1+core [mean]")
+    report = write_report(rows, tmp_path / "b", title="t", comparisons=[pair])["report"]
+    assert "| mp1+core [mean] − mp1+core [top-K] | +5.0 |" in report.read_text()
+    with pytest.raises(ValueError, match="comparison row 'mp1' is not in the results"):
+        write_report(rows, tmp_path / "c", title="t", comparisons=[("mp1", "mp1+core [mean]")])
+    assert not (tmp_path / "c").exists()

@@ -8,9 +8,11 @@ import pytest
 
 from torchrl_core._io import with_json_checksum
 from torchrl_core.cli import main as cli_main
+from torchrl_core.pipeline.results import CellResult
 from torchrl_core.pipeline.study import (
     SHIPPED_STUDIES,
     StudyConfig,
+    _setting_comparisons,
     load_study_config,
     parse_method,
     run_study,
@@ -122,6 +124,25 @@ def test_shipped_configs_load_and_expand():
         cfg = load_study_config(name)
         labels = {c.report_method(len(cfg.settings)) for c in study_cells(cfg)}
         assert set(cfg.paper_reference or {}) <= labels, name
+
+
+def test_settings_are_compared_with_the_default_setting():
+    """An ablation's report pairs each setting's row with the default setting's row."""
+    cfg = load_study_config("ablation_prototypes")
+    rows = [
+        CellResult(
+            task=t,
+            method=c.report_method(len(cfg.settings)),
+            seed=0,
+            evaluations=[],
+            final={"successes": 5, "episodes": 10},
+        )
+        for c in study_cells(cfg)
+        for t in c.tasks
+        if c.setting.name != "mean"  # an unfinished setting is left out
+    ]
+    assert _setting_comparisons(cfg, rows) == [("mp1+core [top-K]", "mp1+core [random terminal]")]
+    assert _setting_comparisons(load_study_config("cpu"), rows) == []  # one setting
 
 
 def test_study_end_to_end_resume_and_kill(tmp_path, monkeypatch):

@@ -1091,6 +1091,7 @@ def write_report(
     title: str,
     paper_reference: Mapping[str, Mapping[str, Any]] | None = None,
     extra_markdown: str = "",
+    comparisons: Sequence[tuple[str, str]] = (),
     k: int = 5,
     level: float = 0.95,
 ) -> dict[str, Path]:
@@ -1107,6 +1108,8 @@ def write_report(
             ``{"DP3": {"Easy": 91.0, "average": (81.5, 2.2)}}``; method names match ours
             case-insensitively.
         extra_markdown: appended to the report as is (notes, commands, caveats).
+        comparisons: ``(a, b)`` row pairs to compare paired by task, after
+            :func:`default_comparisons` (e.g. a study's settings against its default one).
         k, level: top-k of the DP3 protocol and Wilson interval level.
 
     Returns:
@@ -1125,6 +1128,15 @@ def write_report(
     cell_list = [_as_cell(c) for c in cells]
     summary = summarise(cell_list, k=k, level=level)
     reference = _normalise_reference(paper_reference)  # fail before writing anything
+    pairs = default_comparisons(summary["methods"])
+    for a, b in comparisons:  # fail before writing anything
+        for m in (a, b):
+            if m not in summary["methods"]:
+                raise ValueError(
+                    f"comparison row {m!r} is not in the results; accepted: {summary['methods']}"
+                )
+        if (a, b) not in pairs:
+            pairs.append((a, b))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -1169,7 +1181,6 @@ def write_report(
         markdown_tables(summary, "final", paper_reference=paper_reference),
         f"![final success per method]({bars_path.name})\n",
     ]
-    pairs = default_comparisons(summary["methods"])
     if pairs:
         parts += [
             "## Paired differences (final-checkpoint protocol)\n",

@@ -804,6 +804,7 @@ def run_study(
         )
         + _faults_section(faults)
         + _sweep_section(runner, by_cell, report_dir),
+        comparisons=_setting_comparisons(cfg, results),
     )
     torchrl_logger.info(f"study {cfg.name}: {len(todo)}/{len(cells)} cells -> {report['report']}")
     return {
@@ -813,6 +814,26 @@ def run_study(
         "done": len(todo),
         "total": len(cells),
     }
+
+
+def _setting_comparisons(cfg: StudyConfig, results: list[CellResult]) -> list[tuple[str, str]]:
+    """Each setting's row against the ``default`` setting's row of the same method, for the
+    rows whose results share a task (an ablation's paired differences)."""
+    default = next((s for s in cfg.settings if s.name == "default"), None)
+    if default is None or len(cfg.settings) == 1:
+        return []
+    tasks: dict[str, set[str]] = {}
+    for r in results:
+        tasks.setdefault(r.method, set()).add(r.task)
+    n = len(cfg.settings)
+    pairs = []
+    for setting in cfg.settings:
+        for method in [] if setting is default else setting.methods or cfg.methods:
+            ref = StudyCell(default, method, cfg.tasks, cfg.seeds[0]).report_method(n)
+            row = StudyCell(setting, method, cfg.tasks, cfg.seeds[0]).report_method(n)
+            if tasks.get(ref, set()) & tasks.get(row, set()):
+                pairs.append((ref, row))
+    return pairs
 
 
 def _run_cell_job(cfg: StudyConfig, out: str, folder: str) -> str:
