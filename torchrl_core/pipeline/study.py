@@ -820,7 +820,7 @@ def _setting_comparisons(cfg: StudyConfig, results: list[CellResult]) -> list[tu
     """Each setting's row against the ``default`` setting's row of the same method, for the
     rows whose results share a task (an ablation's paired differences)."""
     default = next((s for s in cfg.settings if s.name == "default"), None)
-    if default is None or len(cfg.settings) == 1:
+    if default is None:
         return []
     tasks: dict[str, set[str]] = {}
     for r in results:
