@@ -167,6 +167,19 @@ def test_include_goal_appends_the_goal_position():
         np.testing.assert_allclose(goal, _mw(env)._target_pos, atol=1e-6)
 
 
+def test_remove_robot_zeroes_the_robot_entries_of_the_state():
+    # the state-mode embodiment-free view: hand xyz and gripper zeroed, the objects kept
+    env = make_metaworld_env("pick-place", obs=("state", "full_state"), remove_robot=True)
+    with _closing(env):
+        check_env_specs(env)
+        td = env.rollout(4)
+    for step in (td, td["next"]):
+        assert torch.all(step["state"][:, :4] == 0)
+        assert torch.equal(step["state"][:, 4:], step["full_state"][:, 4:18])
+    # the robot moved, so the zeroed entries did carry something
+    assert not torch.equal(td["full_state"][:, :4], td["next", "full_state"][:, :4])
+
+
 # --------------------------------------------------------------------------------------------
 # Seeding and the reset distribution
 

@@ -126,6 +126,28 @@ def test_shipped_configs_load_and_expand():
         assert set(cfg.paper_reference or {}) <= labels, name
 
 
+def test_source_study_reuses_the_cpu_cells_and_no_point_cloud_folder(tmp_path):
+    """ablation_source's default rows are the cpu study's seed-0 cells (same fingerprint), and
+    none of its cells shares a folder with the point-cloud version (which would be an error)."""
+    from torchrl_core.pipeline.study import _Runner
+
+    cpu, src, pc = (
+        load_study_config(n) for n in ("cpu", "ablation_source", "ablation_source_point_cloud")
+    )
+    prints = {
+        cfg.name: {
+            c.folder: _Runner(cfg, tmp_path, progress=False).cell_fingerprint(c)
+            for c in study_cells(cfg)
+        }
+        for cfg in (cpu, src, pc)
+    }
+    reused = {f for f, h in prints["ablation_source"].items() if prints["cpu"].get(f) == h}
+    assert reused == {"default/mp1/multitask/seed0", "default/mp1+core/multitask/seed0"}
+    assert not set(prints["ablation_source"]) & set(prints["ablation_source_point_cloud"])
+    removed = next(s for s in src.settings if s.name == "af_robot_removed")
+    assert removed.demos == {"action_free_remove_robot": True} and src.obs == "state"
+
+
 def test_settings_are_compared_with_the_default_setting():
     """An ablation's report pairs each setting's row with the default setting's row."""
     cfg = load_study_config("ablation_prototypes")

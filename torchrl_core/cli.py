@@ -99,7 +99,7 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--action-free-remove-robot",
         action="store_true",
-        help="remove the robot arm from the action-free and failed demos' point clouds (embodiment-free observations)",
+        help="remove the robot from the action-free and failed demos (embodiment-free observations): its points from the clouds, its hand and gripper entries from the state (zeroed)",
     )
     p.add_argument(
         "--seed",

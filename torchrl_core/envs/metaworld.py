@@ -54,6 +54,7 @@ METAWORLD_CAMERAS = (
 MAX_EPISODE_STEPS = 500  # Meta-World's own horizon; stepping past it raises inside the env.
 
 _STATE_DIM = 18  # hand xyz, gripper opening, two objects' position + quaternion (padded)
+_ROBOT_STATE = slice(0, 4)  # the entries of "state" that describe the robot: hand xyz, gripper
 _GOAL_SLICE = slice(36, 39)
 
 
@@ -211,6 +212,10 @@ class MetaWorldGymEnv(gymnasium.Env):
             elif mode == "state":
                 parts = [raw[:_STATE_DIM]] + ([raw[_GOAL_SLICE]] if self.include_goal else [])
                 out[mode] = np.concatenate(parts).astype(np.float32)
+                if self.remove_robot:
+                    # zeroed, not dropped: the shape stays that of the robot's own view, as the
+                    # cloud keeps its point count, so one encoder reads both views
+                    out[mode][_ROBOT_STATE] = 0.0
             elif mode == "pixels":
                 out[mode] = self.depth_camera.rgb(mw.data)
             else:
@@ -341,8 +346,10 @@ def make_metaworld_env(
         image_size: render size in pixels (depth and RGB).
         seed: seed of the episode sequence (``None`` leaves the env unseeded).
         max_episode_steps: horizon, at most 500 (Meta-World's own limit).
-        remove_robot: drop the robot's points from the cloud (segmentation-exact), making the
-            observation free of the embodiment.
+        remove_robot: an observation free of the embodiment: the robot's points are dropped
+            from the cloud (segmentation-exact) and the hand and gripper entries of ``"state"``
+            (its first 4) are zeroed, leaving the objects. ``"agent_pos"``, ``"pixels"`` and
+            ``"full_state"`` are unchanged.
         terminate_on_success: end the episode at the first success.
         include_goal: add the goal position to ``"state"``.
         crop_box: world-frame box kept in the cloud, ``((x0, x1), (y0, y1), (z0, z1))``.

@@ -72,6 +72,7 @@ SHIPPED_STUDIES = (
     "ablation_num_demos",
     "ablation_encoder",
     "ablation_source",
+    "ablation_source_point_cloud",
 )
 
 _DEMO_DEFAULTS: dict[str, Any] = {
