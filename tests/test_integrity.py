@@ -204,14 +204,14 @@ def _slow_checkpoint_writer(path: str) -> None:
     )
     real_save = torch.save
 
-    def slow_save(obj, f, *args, **kwargs):  # a slow disk: 64 KiB every 5 ms
+    def slow_save(obj, f, *args, **kwargs):  # a slow disk: 64 KiB every 20 ms
         buffer = io.BytesIO()
         real_save(obj, buffer, *args, **kwargs)
         data = buffer.getvalue()
         for i in range(0, len(data), 1 << 16):
             f.write(data[i : i + (1 << 16)])
             f.flush()
-            time.sleep(0.005)
+            time.sleep(0.02)
 
     torch.save = slow_save
     atomic_torch_save(
@@ -226,8 +226,12 @@ def test_kill_during_checkpoint_write_keeps_the_previous_one(tmp_path, warnings_
     proc.start()
 
     def half_written():
+        if not path.is_file():  # the first write is not renamed into place yet
+            return False
+        # so every temporary listed from now on is the second (slow) write's: it cannot vanish
+        # between the listing and the stat, as the first write's could (a flaky failure)
         temps = list(tmp_path.glob(".checkpoint.pt.*.tmp"))
-        return path.is_file() and temps and temps[0].stat().st_size > 2_000_000
+        return bool(temps) and temps[0].stat().st_size > 2_000_000
 
     _wait_for(half_written, proc, "the middle of the second write")
     _kill(proc)
