@@ -110,7 +110,7 @@ class TestCrop:
     def test_custom_box_shrinks_the_set(self, scene):
         model, data, cam = scene
         full = cam.points(data)
-        half = ((-0.6, 0.0), (0.2, 1.2), (0.005, 0.8))  # the left half of the workspace
+        half = ((-0.5, 0.0), (0.3, 1.0), (0.005, 0.7))  # the left half of the workspace
         small_cam = DepthCamera(model, "corner4", image_size=SIZE, crop_box=half)
         try:
             part = small_cam.points(data)

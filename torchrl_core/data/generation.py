@@ -154,6 +154,7 @@ class ObservationConfig:
     image_size: int = 128
     remove_robot: bool = False
     include_goal: bool = False
+    goal_marker: bool = False
     crop_box: tuple[tuple[float, float], ...] = DEFAULT_CROP_BOX
     fps_backend: str = "auto"
 

@@ -12,6 +12,8 @@ from torchrl_core.envs.metaworld import (
 )
 from torchrl_core.envs.point_cloud import (
     DEFAULT_CROP_BOX,
+    TABLE_CROP_BOX,
+    WORKSPACE_CROP_BOX,
     DepthCamera,
     crop_points,
     farthest_point_sample,
@@ -35,6 +37,8 @@ __all__ = [
     "OBS_MODES",
     "TASK_GROUPS",
     "TASK_INSTRUCTIONS",
+    "TABLE_CROP_BOX",
+    "WORKSPACE_CROP_BOX",
     "DepthCamera",
     "MetaWorldGymEnv",
     "crop_points",

@@ -6,6 +6,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import gymnasium
+import mujoco
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -113,6 +114,7 @@ class MetaWorldGymEnv(gymnasium.Env):
         remove_robot: bool = False,
         terminate_on_success: bool = False,
         include_goal: bool = False,
+        goal_marker: bool = False,
         crop_box: Sequence[Sequence[float]] = DEFAULT_CROP_BOX,
         fps_backend: str = "auto",
     ) -> None:
@@ -136,6 +138,7 @@ class MetaWorldGymEnv(gymnasium.Env):
         self.remove_robot = remove_robot
         self.terminate_on_success = terminate_on_success
         self.include_goal = include_goal
+        self.goal_marker = bool(goal_marker)
         self.fps_backend = fps_backend
 
         # The goal-observable class draws a fresh random task per reset when its rand vec is not
@@ -145,7 +148,8 @@ class MetaWorldGymEnv(gymnasium.Env):
         self._mw.seeded_rand_vec = True
 
         self._camera: DepthCamera | None = None
-        if "point_cloud" in self.obs_modes or "pixels" in self.obs_modes:
+        self._camera_modes = "point_cloud" in self.obs_modes or "pixels" in self.obs_modes
+        if self._camera_modes:
             # Validate the camera now (clear error) but create the GL context lazily, in the
             # process that renders: a ParallelEnv worker must not inherit the parent's context.
             names = DepthCamera.camera_names(self._mw.model)
@@ -186,6 +190,7 @@ class MetaWorldGymEnv(gymnasium.Env):
                 self.camera,
                 image_size=self.image_size,
                 crop_box=self.crop_box,
+                goal_marker=self.goal_marker,
                 # Antialiasing is for RGB only: a point-cloud-only env renders faster without.
                 multisample="pixels" in self.obs_modes,
             )
@@ -229,6 +234,10 @@ class MetaWorldGymEnv(gymnasium.Env):
         if seed is not None:
             self._mw.seed(int(seed))
         raw, _ = self._mw.reset()
+        if self.goal_marker and self._camera_modes:
+            # Meta-World moves the goal site after its last forward pass: without one, the
+            # first frame would draw the marker where the previous episode's goal was.
+            mujoco.mj_forward(self._mw.model, self._mw.data)
         self._t, self._success = 0, False
         return self._observe(raw), {"success": np.asarray(False)}
 
@@ -316,6 +325,7 @@ def make_metaworld_env(
     remove_robot: bool = False,
     terminate_on_success: bool = False,
     include_goal: bool = False,
+    goal_marker: bool = False,
     crop_box: Sequence[Sequence[float]] = DEFAULT_CROP_BOX,
     fps_backend: str = "auto",
     device: torch.device | str | None = None,
@@ -352,7 +362,13 @@ def make_metaworld_env(
             ``"full_state"`` are unchanged.
         terminate_on_success: end the episode at the first success.
         include_goal: add the goal position to ``"state"``.
-        crop_box: world-frame box kept in the cloud, ``((x0, x1), (y0, y1), (z0, z1))``.
+        goal_marker: draw the goal site in ``"point_cloud"`` and ``"pixels"`` (the goal visible,
+            as in DP3's renders, which draw every site); ``False`` hides every site marker.
+            In 8 of the 11 Hard and Very Hard tasks the goal is drawn at random per episode, so
+            a policy that cannot see it can only aim at the average goal.
+        crop_box: world-frame box kept in the cloud, ``((x0, x1), (y0, y1), (z0, z1))``;
+            default :data:`~torchrl_core.envs.WORKSPACE_CROP_BOX` (objects and gripper, not the
+            robot's base).
         fps_backend: ``"auto"``, ``"fpsample"``, ``"numpy"`` or ``"torch"``.
         device: device of the output tensors.
 
@@ -375,6 +391,7 @@ def make_metaworld_env(
         remove_robot=remove_robot,
         terminate_on_success=terminate_on_success,
         include_goal=include_goal,
+        goal_marker=goal_marker,
         crop_box=crop_box,
         fps_backend=fps_backend,
     )

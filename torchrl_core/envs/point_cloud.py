@@ -19,6 +19,8 @@ import numpy as np
 
 __all__ = [
     "DEFAULT_CROP_BOX",
+    "TABLE_CROP_BOX",
+    "WORKSPACE_CROP_BOX",
     "FPS_BACKENDS",
     "DepthCamera",
     "check_crop_box",
@@ -27,8 +29,18 @@ __all__ = [
     "unproject_depth",
 ]
 
-# x, y, z bounds (metres, world frame) of the Meta-World workspace; z > 5 mm drops the table top.
-DEFAULT_CROP_BOX: tuple[tuple[float, float], ...] = ((-0.6, 0.6), (0.2, 1.2), (0.005, 0.8))
+# x, y, z bounds (metres, world frame); z > 5 mm drops the table top in both.
+#: The whole table and the robot's body above it (the library's default before the point-cloud
+#: gate of 2026-12-18): about half of the points are the robot's, and a small object gets ~1% of
+#: a farthest-point-sampled cloud.
+TABLE_CROP_BOX: tuple[tuple[float, float], ...] = ((-0.6, 0.6), (0.2, 1.2), (0.005, 0.8))
+#: Where Meta-World's objects and the gripper are: x in [-0.5, 0.5], y in [0.3, 1.0] (the hand of
+#: the scripted experts stays in x [-0.36, 0.49], y [0.40, 0.89] over the 50 tasks) and up to
+#: 0.7 m (the shelf of shelf-place reaches 0.66 m, the hand 0.45 m). It drops the robot's base,
+#: the table's far edges and most of the arm: the object gets about twice the points.
+WORKSPACE_CROP_BOX: tuple[tuple[float, float], ...] = ((-0.5, 0.5), (0.3, 1.0), (0.005, 0.7))
+#: The crop box of :func:`~torchrl_core.envs.make_metaworld_env` and the demo generator.
+DEFAULT_CROP_BOX = WORKSPACE_CROP_BOX
 
 FPS_BACKENDS = ("auto", "fpsample", "numpy", "torch")
 
@@ -123,7 +135,7 @@ def crop_points(points: np.ndarray, box: Sequence[Sequence[float]]) -> np.ndarra
 
     Examples:
         With the Meta-World workspace box: a point above the table, one on the table top
-        (``z = 0``, below ``z0 = 0.005``) and one beyond ``x1 = 0.6``:
+        (``z = 0``, below ``z0 = 0.005``) and one beyond ``x1 = 0.5``:
 
         >>> pts = np.array([[0.0, 0.5, 0.1], [0.0, 0.5, 0.0], [1.0, 0.5, 0.1]], dtype=np.float32)
         >>> crop_points(pts, DEFAULT_CROP_BOX)
@@ -173,6 +185,7 @@ def _fps_torch(points: np.ndarray, n: int) -> np.ndarray:
 
 
 _FPSAMPLE_TREE_HEIGHT = 5
+_GOAL_SITE_GROUP = 5  # not drawn by MuJoCo's default visual options
 
 
 def _fps_fpsample(points: np.ndarray, n: int) -> np.ndarray:
@@ -290,8 +303,13 @@ class DepthCamera:
         camera: camera name (see :attr:`camera_names`).
         image_size: height and width of the render in pixels.
         crop_box: world-frame ``((x0, x1), (y0, y1), (z0, z1))`` kept in the cloud.
-        hide_sites: hide site markers (Meta-World draws its goal as a site: a visible goal
-            marker would tell the policy where the goal is).
+        hide_sites: hide the site markers (Meta-World draws its goal, and markers on the robot,
+            as sites). ``False`` draws every site of groups 0-2, as DP3's mujoco-py renderer does.
+        goal_marker: draw the task's ``"goal"`` site (a 2 cm sphere, 5 mm for some tasks) even
+            when the other sites are hidden: the cloud then shows where the goal is, which in
+            most Hard tasks is drawn at random per episode. Tasks without a goal site (e.g.
+            button-press) are unchanged. The site is moved to its own site group (5) of
+            ``model`` for this, which changes nothing else.
         robot_root: name of the body whose subtree is the robot (for robot removal).
         multisample: render into a multisampled (antialiased) buffer, as MuJoCo does by
             default. Only :meth:`rgb` needs it; a depth-only camera renders ~10% faster without
@@ -316,6 +334,7 @@ class DepthCamera:
         image_size: int = 128,
         crop_box: Sequence[Sequence[float]] = DEFAULT_CROP_BOX,
         hide_sites: bool = True,
+        goal_marker: bool = False,
         robot_root: str = "base",
         multisample: bool = True,
     ) -> None:
@@ -333,6 +352,12 @@ class DepthCamera:
         self._option = mujoco.MjvOption()
         if hide_sites:
             self._option.sitegroup[:] = 0
+        self.goal_marker = bool(goal_marker)
+        if goal_marker:
+            goal = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "goal")
+            if goal >= 0:
+                model.site_group[goal] = _GOAL_SITE_GROUP
+                self._option.sitegroup[_GOAL_SITE_GROUP] = 1
         self._robot_geoms = _robot_geom_mask(model, robot_root)
         self._seg_rgb = np.empty((image_size, image_size, 3), dtype=np.uint8)
         # Per-pixel rays and the float64 work buffer are the same every frame: made once.
@@ -404,6 +429,17 @@ class DepthCamera:
     ) -> np.ndarray:
         """``[num_points, 3]`` float32 world-frame cloud: crop, then farthest point sampling."""
         pts = self.points(data, remove_robot=remove_robot)
+        if pts.shape[0] == 0:
+            raise ValueError(
+                f"no point of camera {self.camera!r} lies inside the crop box {self.crop_box} "
+                f"(remove_robot={remove_robot}): the cloud would be empty. Widen crop_box (x, y, "
+                "z bounds in metres, world frame) or choose another camera."
+            )
+        if not np.isfinite(pts).all():
+            raise ValueError(
+                f"camera {self.camera!r} produced {int((~np.isfinite(pts)).any(-1).sum())} "
+                "non-finite points (NaN/inf depth): the OpenGL depth buffer is broken."
+            )
         return pts[farthest_point_sample(pts, num_points, backend=fps_backend)]
 
     def rgb(self, data: mujoco.MjData) -> np.ndarray:

@@ -165,11 +165,42 @@ class ObsActionNormalizer(nn.Module):
         return [_td_key(name) for name in self.normalizers]
 
     def fit(
-        self, tensordict: TensorDictBase, keys: Iterable[str | tuple[str, ...]]
+        self,
+        tensordict: TensorDictBase,
+        keys: Iterable[str | tuple[str, ...]],
+        *,
+        require_range: Iterable[str | tuple[str, ...]] = (),
     ) -> ObsActionNormalizer:
-        """Fits one normaliser per key on ``tensordict[key]`` (over all leading dims)."""
+        """Fits one normaliser per key on ``tensordict[key]`` (over all leading dims).
+
+        A point cloud ``[..., N, 3]`` gets one range per axis (x, y, z) over every point of
+        every frame, as DP3's normaliser. Keys in ``require_range`` must vary along every
+        dimension: a constant axis (e.g. a cloud flattened onto one plane by a bad crop) is a
+        ``ValueError`` naming the key and the axis, instead of a silently unscaled input.
+        Other keys may hold constant dimensions (padding), which are only centred.
+        """
+        strict = {_module_name(k) for k in require_range}
         for key in keys:
-            self.normalizers[_module_name(key)] = RangeNormalizer().fit(tensordict.get(key))
+            name = _module_name(key)
+            value = tensordict.get(key)
+            if not torch.isfinite(value).all():
+                bad = (~torch.isfinite(value)).reshape(-1, value.shape[-1]).any(-1).sum()
+                raise ValueError(
+                    f"cannot fit the normaliser of {key!r} (shape {tuple(value.shape)}): "
+                    f"{int(bad)} of its vectors hold NaN or inf values."
+                )
+            norm = RangeNormalizer().fit(value)
+            if name in strict:
+                flat_value = value.detach().reshape(-1, value.shape[-1])
+                span = flat_value.amax(0) - flat_value.amin(0)
+                constant = (span < norm.range_eps).nonzero().flatten().tolist()
+                if constant:
+                    raise ValueError(
+                        f"the normaliser of {key!r} (shape {tuple(value.shape)}) has axes of "
+                        f"zero range: {constant} (0 = x, 1 = y, 2 = z for a cloud), each within "
+                        f"{norm.range_eps} of a constant. Check the crop box and the data."
+                    )
+            self.normalizers[name] = norm
         return self
 
     def __getitem__(self, key: str | tuple[str, ...]) -> RangeNormalizer:

@@ -43,6 +43,9 @@ class ChunkObservationEncoder(nn.Module):
         state_dim: size of the state vector (required with ``state_key``).
         state_out: size of the state feature.
         state_hidden: hidden widths of the state MLP.
+        num_points: the cloud size the encoder was trained on, or ``None`` for any: PointNet's
+            max-pool accepts any size, but another size is another distribution of points (a
+            policy trained on 256 points is not the same policy on 512), so it is refused.
 
     Examples:
         >>> import torch
@@ -72,6 +75,7 @@ class ChunkObservationEncoder(nn.Module):
         state_dim: int | None = None,
         state_out: int = 64,
         state_hidden: Sequence[int] = (256, 256),
+        num_points: int | None = None,
     ) -> None:
         super().__init__()
         if point_cloud_key is None and agent_pos_key is None and state_key is None:
@@ -89,6 +93,7 @@ class ChunkObservationEncoder(nn.Module):
         self.agent_pos_key = agent_pos_key
         self.state_key = state_key
         self.n_obs_steps = int(n_obs_steps)
+        self.num_points = None if num_points is None else int(num_points)
         self.pc_channels = int(pc_channels)
         self.agent_pos_dim = int(agent_pos_dim)
         self.state_dim = None if state_dim is None else int(state_dim)
@@ -137,6 +142,18 @@ class ChunkObservationEncoder(nn.Module):
                 raise ValueError(
                     f"ChunkObservationEncoder: {self.point_cloud_key!r} needs at least "
                     f"{self.pc_channels} channels per point, got {tuple(points.shape)}."
+                )
+            if not torch.isfinite(points).all():
+                raise ValueError(
+                    f"ChunkObservationEncoder: {self.point_cloud_key!r} (shape "
+                    f"{tuple(points.shape)}) holds NaN or inf coordinates."
+                )
+            if self.num_points is not None and points.shape[-2] != self.num_points:
+                raise ValueError(
+                    f"ChunkObservationEncoder: {self.point_cloud_key!r} has "
+                    f"{points.shape[-2]} points per cloud (shape {tuple(points.shape)}); this "
+                    f"encoder was trained on {self.num_points}-point clouds. Make the env with "
+                    f"num_points={self.num_points} (a loaded policy's make_env does)."
                 )
             features.append(self.point_encoder(points[..., : self.pc_channels]))
         if self.agent_mlp is not None:

@@ -107,6 +107,9 @@ class PolicyConfig:
         goal_dim: size of ``z_t`` / ``z_goal`` (the outcome encoder's ``embed_dim``; 384 for text).
         num_inference_steps: DDIM steps (dp3) or MeanFlow steps (mp1).
         dispersive_weight: weight of MP1's dispersive regulariser (mp1 only; 0 disables it).
+        cloud_normalization: map each axis of the point cloud to ``[-1, 1]`` with ranges fitted
+            on the demos (as DP3's normaliser; stored in ``policy.pt``), instead of feeding
+            world coordinates in metres to the PointNet.
         overrides: explicit model sizes that replace the preset's (keys of :data:`POLICY_PRESETS`).
 
     Raises:
@@ -151,6 +154,7 @@ class PolicyConfig:
     goal_dim: int = 64
     num_inference_steps: int | None = None
     dispersive_weight: float = 0.0
+    cloud_normalization: bool = True
     overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -195,6 +199,14 @@ class PolicyConfig:
     def needs_z_t(self) -> bool:
         """Whether the policy reads ``z_t`` (so it needs an outcome encoder)."""
         return self.variant in ("core", "no_z_goal", "gated_delta")
+
+    @property
+    def normalized_keys(self) -> tuple[str, ...]:
+        """The entries whose ranges are fitted on the demos: the action and the observations
+        (the point cloud per axis, with :attr:`cloud_normalization`)."""
+        return ("action",) + tuple(
+            k for k in self.obs_keys if k != "point_cloud" or self.cloud_normalization
+        )
 
     @property
     def obs_keys(self) -> tuple[str, ...]:
@@ -264,6 +276,7 @@ def build_policy(
         state_dim=cfg.state_dim,
         state_out=sizes["state_out"],
         state_hidden=sizes["state_hidden"],
+        num_points=cfg.num_points if pc else None,
     )
     goal = GoalConditioning(obs_encoder.out_dim, cfg.goal_dim, variant=cfg.variant)
     dp3 = cfg.backbone == "dp3"

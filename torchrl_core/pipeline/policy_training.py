@@ -304,6 +304,9 @@ class PolicyBundle:
         if task not in self.tasks:
             raise ValueError(f"this policy was trained on {self.tasks}, not on {task!r}.")
         kwargs.setdefault("device", _env_device(self.device))
+        # the demos' view (crop box, goal marker, camera...), unless the caller overrides it
+        for key, value in self.meta.get("observation", {}).items():
+            kwargs.setdefault(key, value)
         return make_policy_env(
             task,
             self.config,
@@ -380,6 +383,39 @@ def _find_robot_datasets(cfg: PolicyTrainingConfig) -> dict[str, list[DemoDatase
             f"{missing or cfg.tasks or 'any task'}: generate some with `torchrl-core generate`."
         )
     return dict(sorted(by_task.items()))
+
+
+#: the dataset observation settings that decide what an env renders for the policy (the rest,
+#: ``obs`` and ``remove_robot``, follow from the policy's config and the robot's own view)
+RENDER_SETTINGS = ("camera", "image_size", "crop_box", "goal_marker", "include_goal", "fps_backend")
+
+
+def _dataset_observation(by_task: dict[str, list[DemoDataset]]) -> dict[str, Any]:
+    """The render settings of the robot demos, which evaluation must reproduce.
+
+    Raises:
+        ValueError: two robot datasets were rendered differently (the policy could not be
+            evaluated on both views).
+    """
+    found: dict[str, Any] | None = None
+    first = None
+    for datasets in by_task.values():
+        for ds in datasets:
+            obs = ds.metadata.get("observation", {})
+            settings = {k: obs[k] for k in RENDER_SETTINGS if k in obs}
+            if "crop_box" in settings:  # JSON lists -> the tuples make_metaworld_env validates
+                settings["crop_box"] = tuple(tuple(b) for b in settings["crop_box"])
+            if found is None:
+                found, first = settings, ds.root
+            elif settings != found:
+                differ = sorted(
+                    k for k in set(found) | set(settings) if found.get(k) != settings.get(k)
+                )
+                raise ValueError(
+                    f"the robot datasets {first} and {ds.root} were rendered with different "
+                    f"observation settings ({', '.join(differ)}): train on datasets of one view."
+                )
+    return found or {}
 
 
 def _task_frames(datasets: list[DemoDataset], cfg: PolicyTrainingConfig) -> TensorDict:
@@ -603,6 +639,7 @@ def _evaluate_tasks(
     encoder_obs_key: str | None,
     table: dict[int, torch.Tensor] | None,
     device: torch.device,
+    observation: dict[str, Any],
 ) -> dict[str, dict[str, int]]:
     actor = make_chunk_actor(bundle_policy, cfg.policy.n_obs_steps, cfg.policy.n_action_steps)
     results = {}
@@ -619,6 +656,7 @@ def _evaluate_tasks(
             seed=PERIODIC_EVAL_SEED,
             max_episode_steps=cfg.eval_max_steps,
             device=_env_device(device),
+            **observation,
         )
         try:
             res = evaluate_policy(
@@ -685,6 +723,7 @@ def _train_policy(
 
     by_task = _find_robot_datasets(cfg)
     tasks = list(by_task)
+    observation = _dataset_observation(by_task)
     encoder, enc_cfg = _load_encoder(
         cfg.encoder if (pcfg.needs_z_t or pcfg.goal_source == "prototype") else None
     )
@@ -702,8 +741,11 @@ def _train_policy(
         cfg, by_task, encoder if pcfg.needs_z_t else None, encoder_obs_key, goal
     )
     all_frames = torch.cat(frames)
-    low_dim = [k for k in pcfg.obs_keys if k != "point_cloud"]
-    normalizer = ObsActionNormalizer().fit(all_frames, ["action", *low_dim])
+    # the cloud's axes are fitted over every point of every frame; a cloud flattened onto a
+    # plane (a bad crop) is refused by name rather than left unscaled
+    normalizer = ObsActionNormalizer().fit(
+        all_frames, pcfg.normalized_keys, require_range=("point_cloud",)
+    )
     history = list(pcfg.obs_keys) + (["z_t"] if pcfg.needs_z_t else [])
     buffer = ChunkWindowBuffer(
         frames,
@@ -803,7 +845,7 @@ def _train_policy(
         if not ctx.is_main:  # under DDP rank 0 evaluates; the others wait at the next step
             return
         per_task = _evaluate_tasks(
-            eval_policy(), cfg, tasks, encoder, encoder_obs_key, table, device
+            eval_policy(), cfg, tasks, encoder, encoder_obs_key, table, device, observation
         )
         successes = sum(r["successes"] for r in per_task.values())
         episodes = sum(r["episodes"] for r in per_task.values())
@@ -904,6 +946,7 @@ def _train_policy(
                 "epochs": epoch,
                 "train_seconds": round(elapsed, 1),
                 "evaluations": evaluations,
+                "observation": observation,
             },
         )
 
