@@ -52,14 +52,23 @@ def _frames(num_points: int, episodes: int = 10, steps: int = 150) -> list[Tenso
 
 def _setup(num_points: int, horizon: int, n_action_steps: int, batch: int, backbone: str):
     cfg = PolicyConfig(
-        backbone=backbone, obs="point_cloud", num_points=num_points, horizon=horizon,
-        n_obs_steps=2, n_action_steps=n_action_steps,
+        backbone=backbone,
+        obs="point_cloud",
+        num_points=num_points,
+        horizon=horizon,
+        n_obs_steps=2,
+        n_action_steps=n_action_steps,
     )
     frames = _frames(num_points)
     norm = ObsActionNormalizer().fit(torch.cat(frames), cfg.normalized_keys)
     buffer = ChunkWindowBuffer(
-        frames, obs_keys=list(cfg.obs_keys), horizon=horizon, n_obs_steps=2,
-        anchor_keys=("task_id",), batch_size=batch, seed=0,
+        frames,
+        obs_keys=list(cfg.obs_keys),
+        horizon=horizon,
+        n_obs_steps=2,
+        anchor_keys=("task_id",),
+        batch_size=batch,
+        seed=0,
     )
     policy, loss = build_policy(cfg, norm)
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
@@ -88,20 +97,27 @@ def iterations_per_second(cell: tuple, steps: int, backbone: str) -> float:
 def profile(cell: tuple, steps: int, backbone: str) -> dict[str, float]:
     """Milliseconds per step in each part (synchronous CPU: wall times add up)."""
     policy, loss, buffer, opt = _setup(*cell, backbone)
-    parts = dict.fromkeys(["sample", "obs encoder", "denoiser + loss", "backward", "optimiser"], 0.0)
+    parts = dict.fromkeys(
+        ["sample", "obs encoder", "denoiser + loss", "backward", "optimiser"], 0.0
+    )
     for i in range(steps + 3):
         t0 = time.perf_counter()
         batch = buffer.sample()
         t1 = time.perf_counter()
         history = policy.normalizer.normalize(
-            TensorDict({k: batch["observation", k] for k in policy.obs_keys}, batch_size=batch.batch_size)
+            TensorDict(
+                {k: batch["observation", k] for k in policy.obs_keys}, batch_size=batch.batch_size
+            )
         )
         feat = policy.obs_encoder(history)
         cond = policy.goal(feat, None, None)
         t2 = time.perf_counter()
         td = TensorDict(
-            {"condition": cond, "action_chunk": policy.normalizer.normalize_action(batch["action_chunk"]),
-             "action_is_pad": batch["action_is_pad"]},
+            {
+                "condition": cond,
+                "action_chunk": policy.normalizer.normalize_action(batch["action_chunk"]),
+                "action_is_pad": batch["action_is_pad"],
+            },
             batch_size=batch.batch_size,
         )
         out = loss(td)
@@ -141,30 +157,54 @@ def matmul_peak(seconds: float = 2.0) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--backbone", default="dp3", choices=["dp3", "mp1"])
-    parser.add_argument("--cells", nargs="+", default=["512,16,8,64", "512,16,8,32", "512,4,3,64", "512,4,3,32", "256,4,3,64", "128,4,3,64"],
-                        help="points,horizon,n_action_steps,batch")
+    parser.add_argument(
+        "--cells",
+        nargs="+",
+        default=[
+            "512,16,8,64",
+            "512,16,8,32",
+            "512,4,3,64",
+            "512,4,3,32",
+            "256,4,3,64",
+            "128,4,3,64",
+        ],
+        help="points,horizon,n_action_steps,batch",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     cells = [tuple(int(x) for x in c.split(",")) for c in args.cells]
     peak = matmul_peak()
-    print(f"# {args.backbone}, cpu preset, {args.threads} torch threads; float32 matmul peak {peak / 1e9:.1f} GFLOP/s")
-    print("| points | horizon | executed | batch | it/s | ratio | GFLOP/step | GFLOP/s | % of peak |")
+    print(
+        f"# {args.backbone}, cpu preset, {args.threads} torch threads; float32 matmul peak {peak / 1e9:.1f} GFLOP/s"
+    )
+    print(
+        "| points | horizon | executed | batch | it/s | ratio | GFLOP/step | GFLOP/s | % of peak |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     base = None
     for cell in cells:
         its = iterations_per_second(cell, args.steps, args.backbone)
         base = base or its
         fl = step_flops(cell, args.backbone)
-        print(f"| {cell[0]} | {cell[1]} | {cell[2]} | {cell[3]} | {its:.2f} | {its / base:.2f}x | {fl / 1e9:.2f} | {fl * its / 1e9:.1f} | {100 * fl * its / peak:.0f}% |", flush=True)
+        print(
+            f"| {cell[0]} | {cell[1]} | {cell[2]} | {cell[3]} | {its:.2f} | {its / base:.2f}x | {fl / 1e9:.2f} | {fl * its / 1e9:.1f} | {100 * fl * its / peak:.0f}% |",
+            flush=True,
+        )
     print("\nTime split of one step (ms):")
     for cell in (cells[0], cells[2] if len(cells) > 2 else cells[0]):
         parts = profile(cell, args.steps, args.backbone)
         total = sum(parts.values())
-        print(f"- {cell}: " + ", ".join(f"{k} {v:.1f} ({100 * v / total:.0f}%)" for k, v in parts.items()) + f"; total {total:.1f}")
+        print(
+            f"- {cell}: "
+            + ", ".join(f"{k} {v:.1f} ({100 * v / total:.0f}%)" for k, v in parts.items())
+            + f"; total {total:.1f}"
+        )
 
 
 if __name__ == "__main__":

@@ -58,7 +58,9 @@ SETTINGS: dict[str, dict] = {
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--task", required=True)
     p.add_argument("--backbone", default="dp3", choices=["dp3", "mp1"])
     p.add_argument("--setting", default="final", choices=list(SETTINGS))
@@ -89,7 +91,10 @@ def main() -> None:
     work = Path(args.work)
     t0 = time.time()
     obs = ObservationConfig(
-        obs=("point_cloud", "agent_pos"), num_points=512, crop_box=crop, goal_marker=s["goal_marker"]
+        obs=("point_cloud", "agent_pos"),
+        num_points=512,
+        crop_box=crop,
+        goal_marker=s["goal_marker"],
     )
     paths = generate_task_datasets(
         task, work / "demos" / view, {"robot": 10}, observation=obs, resume=True, progress=False
@@ -141,7 +146,11 @@ def main() -> None:
         "successes": ev.successes,
         "episodes": ev.episodes,
         "success_rate": ev.successes / ev.episodes,
-        "seconds": {"demos": round(t_demos, 1), "train": round(t_train, 1), "eval": round(t_eval, 1)},
+        "seconds": {
+            "demos": round(t_demos, 1),
+            "train": round(t_train, 1),
+            "eval": round(t_eval, 1),
+        },
         "train_it_per_s": round(result.iterations_per_second, 2),
         "threads": args.threads,
         "machine": f"{platform.machine()} {os.cpu_count()} cores, {platform.python_version()}, torch {torch.__version__}",

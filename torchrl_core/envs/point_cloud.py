@@ -400,10 +400,26 @@ class DepthCamera:
 
     def points(self, data: mujoco.MjData, *, remove_robot: bool = False) -> np.ndarray:
         """All world-frame points of the current frame inside the crop box, ``[M, 3]``."""
+        pts, _ = self._points(data, remove_robot=remove_robot, label_robot=False)
+        return pts
+
+    def labelled_points(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+        """The points of :meth:`points` and ``[M]`` bool: which of them are the robot's.
+
+        For diagnostics (how much of a cloud is the robot, what a crop keeps): the labels come
+        from the segmentation the depth pass draws anyway.
+        """
+        pts, robot = self._points(data, remove_robot=False, label_robot=True)
+        return pts, robot
+
+    def _points(
+        self, data: mujoco.MjData, *, remove_robot: bool, label_robot: bool
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         depth = self.depth(data)
         keep = depth.reshape(-1) < self.model.stat.extent * self.model.vis.map.zfar * 0.99
+        robot = self._segment_robot().reshape(-1) if (remove_robot or label_robot) else None
         if remove_robot:
-            keep &= ~self._segment_robot().reshape(-1)
+            keep &= ~robot
         fovy = float(self.model.cam_fovy[self._cam_id])
         if fovy != self._rays_fovy:  # (re)computed only if someone edits the model's fovy
             self._rays, self._rays_fovy = _pixel_rays(*depth.shape, fovy), fovy
@@ -417,7 +433,8 @@ class DepthCamera:
         # One gather of the points that are both rendered and inside the box (the same set,
         # in the same pixel order, as filtering on depth first and on the box second).
         keep &= _crop_mask(coords, self.crop_box)
-        return np.ascontiguousarray(coords[:, keep].T)
+        pts = np.ascontiguousarray(coords[:, keep].T)
+        return pts, (robot[keep] if label_robot else None)
 
     def point_cloud(
         self,

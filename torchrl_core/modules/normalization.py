@@ -61,18 +61,38 @@ class RangeNormalizer(nn.Module):
         return int(self.offset.numel()) or None
 
     @torch.no_grad()
-    def fit(self, x: torch.Tensor) -> RangeNormalizer:
-        """Fits min/max over all leading dimensions of ``x [..., D]``; returns ``self``."""
+    def fit(
+        self, x: torch.Tensor, *, require_range: bool = False, name: str = "the data"
+    ) -> RangeNormalizer:
+        """Fits min/max over all leading dimensions of ``x [..., D]``; returns ``self``.
+
+        With ``require_range``, a dimension of (near) zero range is a ``ValueError`` naming
+        ``name`` and the dimension (for a point cloud, the axis: 0 = x, 1 = y, 2 = z), instead
+        of a dimension left unscaled.
+        """
         if x.dim() < 1 or x.shape[-1] == 0 or x.numel() == 0:
-            raise ValueError(f"cannot fit a RangeNormalizer on shape {tuple(x.shape)}.")
+            raise ValueError(f"cannot fit a RangeNormalizer on {name}, shape {tuple(x.shape)}.")
         if self.dim is not None and x.shape[-1] != self.dim:
-            raise ValueError(f"expected data with {self.dim} dims, got {tuple(x.shape)}.")
+            raise ValueError(
+                f"expected {name} with {self.dim} dims per vector, got shape {tuple(x.shape)}."
+            )
         flat = x.detach().reshape(-1, x.shape[-1]).to(torch.float64)
         if not torch.isfinite(flat).all():
-            raise ValueError("cannot fit a RangeNormalizer on data with NaN or inf values.")
+            bad = int((~torch.isfinite(flat)).any(-1).sum())
+            raise ValueError(
+                f"cannot fit a RangeNormalizer on {name} (shape {tuple(x.shape)}): {bad} of its "
+                "vectors hold NaN or inf values."
+            )
         low, high = flat.amin(dim=0), flat.amax(dim=0)
         span = high - low
         constant = span < self.range_eps
+        if require_range and bool(constant.any()):
+            raise ValueError(
+                f"{name} (shape {tuple(x.shape)}) has dimensions of zero range: "
+                f"{constant.nonzero().flatten().tolist()} (0 = x, 1 = y, 2 = z for a point "
+                f"cloud), each within {self.range_eps} of a constant. Check the crop box and "
+                "the data."
+            )
         scale = torch.where(constant, torch.ones_like(span), 2.0 / span.clamp_min(self.range_eps))
         offset = torch.where(constant, -low, -1.0 - low * scale)
         device = self.offset.device
@@ -182,24 +202,9 @@ class ObsActionNormalizer(nn.Module):
         strict = {_module_name(k) for k in require_range}
         for key in keys:
             name = _module_name(key)
-            value = tensordict.get(key)
-            if not torch.isfinite(value).all():
-                bad = (~torch.isfinite(value)).reshape(-1, value.shape[-1]).any(-1).sum()
-                raise ValueError(
-                    f"cannot fit the normaliser of {key!r} (shape {tuple(value.shape)}): "
-                    f"{int(bad)} of its vectors hold NaN or inf values."
-                )
-            norm = RangeNormalizer().fit(value)
-            if name in strict:
-                flat_value = value.detach().reshape(-1, value.shape[-1])
-                span = flat_value.amax(0) - flat_value.amin(0)
-                constant = (span < norm.range_eps).nonzero().flatten().tolist()
-                if constant:
-                    raise ValueError(
-                        f"the normaliser of {key!r} (shape {tuple(value.shape)}) has axes of "
-                        f"zero range: {constant} (0 = x, 1 = y, 2 = z for a cloud), each within "
-                        f"{norm.range_eps} of a constant. Check the crop box and the data."
-                    )
+            norm = RangeNormalizer().fit(
+                tensordict.get(key), require_range=name in strict, name=f"{key!r}"
+            )
             self.normalizers[name] = norm
         return self
 

@@ -26,6 +26,7 @@ from torchrl.modules import MLP
 
 from torchrl_core._io import atomic_torch_save, verify_or_warn
 from torchrl_core.modules.encoders import PointNetEncoder, StateEncoder
+from torchrl_core.modules.normalization import RangeNormalizer
 
 __all__ = [
     "BACKBONES",
@@ -61,6 +62,10 @@ class OutcomeEncoder(nn.Module):
             ``[..., feature_dim]``.
         embed_dim: size of the outcome embedding ``z``.
         feature_dim: size of the backbone's output; defaults to ``backbone.out_dim``.
+        input_normalizer: a :class:`~torchrl_core.modules.RangeNormalizer` applied to the
+            observation first (a point cloud's x, y, z each mapped to ``[-1, 1]``), or ``None``.
+            Its ranges are buffers: fitted once on the Stage-I demos, saved in ``encoder.pt``
+            and applied wherever the encoder runs (env transforms, replay buffers, Stage II).
 
     Examples:
         >>> import torch
@@ -74,7 +79,11 @@ class OutcomeEncoder(nn.Module):
     """
 
     def __init__(
-        self, backbone: nn.Module, embed_dim: int = 64, feature_dim: int | None = None
+        self,
+        backbone: nn.Module,
+        embed_dim: int = 64,
+        feature_dim: int | None = None,
+        input_normalizer: RangeNormalizer | None = None,
     ) -> None:
         super().__init__()
         if feature_dim is None:
@@ -91,10 +100,31 @@ class OutcomeEncoder(nn.Module):
         self.embed_dim = int(embed_dim)
         self.feature_dim = int(feature_dim)
         self.projection = nn.Linear(self.feature_dim, self.embed_dim)
+        self.input_normalizer = input_normalizer
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """Returns the unit-norm outcome embedding ``z`` of shape ``[..., embed_dim]``."""
+        if self.input_normalizer is not None and bool(self.input_normalizer.fitted):
+            obs = self.input_normalizer(obs)
         return F.normalize(self.projection(self.backbone(obs)), dim=-1)
+
+    def fit_input_normalizer(self, obs: torch.Tensor, name: str = "the observation") -> None:
+        """Fits the input normaliser on ``obs [..., in_dim]`` (e.g. every point of every
+        Stage-I frame); a dimension of zero range is a ``ValueError`` naming it. Until fitted,
+        the input passes unchanged (a freshly built encoder is random anyway).
+
+        Examples:
+            >>> import torch
+            >>> from torchrl_core.modules import encoder_preset
+            >>> f_phi = encoder_preset("cpu").build_encoder()
+            >>> clouds = torch.rand(10, 128, 3) * torch.tensor([1.0, 0.7, 0.5])
+            >>> f_phi.fit_input_normalizer(clouds, "point_cloud")
+            >>> f_phi.input_normalizer.normalize(clouds).amin().item() >= -1.0
+            True
+        """
+        if self.input_normalizer is None:
+            raise RuntimeError("this encoder has no input normaliser (normalize_input=False).")
+        self.input_normalizer.fit(obs, require_range=True, name=name)
 
     def as_tensordict_module(
         self, in_key: NestedKey = "point_cloud", out_key: NestedKey = "z_t"
@@ -187,6 +217,10 @@ class OutcomeEncoderConfig:
             of the state vector (required for ``"state"``).
         use_layernorm: LayerNorm after the backbone's linear layers.
         head_hidden: hidden width of the auxiliary heads.
+        normalize_input: give the encoder an input normaliser (per point axis, or per state
+            entry), fitted on the Stage-I demos before training (the ``cpu`` and ``paper``
+            presets do, as the authors' release and DP3 normalise clouds; older encoders,
+            saved without one, load as they were).
 
     Examples:
         >>> cfg = OutcomeEncoderConfig(hidden_dims=(32, 64, 128), feature_dim=128)
@@ -206,6 +240,7 @@ class OutcomeEncoderConfig:
     in_dim: int | None = None
     use_layernorm: bool = True
     head_hidden: int = 64
+    normalize_input: bool = False
 
     def __post_init__(self) -> None:
         if self.backbone not in BACKBONES:
@@ -238,7 +273,8 @@ class OutcomeEncoderConfig:
 
     def build_encoder(self) -> OutcomeEncoder:
         """A fresh :class:`OutcomeEncoder` of this config (random weights)."""
-        return OutcomeEncoder(self.build_backbone(), self.embed_dim, self.feature_dim)
+        norm = RangeNormalizer(self.in_dim) if self.normalize_input else None
+        return OutcomeEncoder(self.build_backbone(), self.embed_dim, self.feature_dim, norm)
 
     def build_heads(self) -> OutcomeHeads:
         """Fresh :class:`OutcomeHeads` matching this config's ``embed_dim``."""
@@ -266,11 +302,23 @@ ENCODER_PRESETS: Mapping[str, Mapping[str, Any]] = MappingProxyType(
     {
         # DP3's PointNet widths, as in the paper.
         "paper": MappingProxyType(
-            dict(backbone="pointnet", hidden_dims=(64, 128, 256), feature_dim=256, embed_dim=64)
+            dict(
+                backbone="pointnet",
+                hidden_dims=(64, 128, 256),
+                feature_dim=256,
+                embed_dim=64,
+                normalize_input=True,
+            )
         ),
         # Narrower PointNet for 2-core CPUs (about 5x faster training, see NOTES.md).
         "cpu": MappingProxyType(
-            dict(backbone="pointnet", hidden_dims=(32, 64, 128), feature_dim=128, embed_dim=64)
+            dict(
+                backbone="pointnet",
+                hidden_dims=(32, 64, 128),
+                feature_dim=128,
+                embed_dim=64,
+                normalize_input=True,
+            )
         ),
         # MLP on flat state vectors; needs in_dim.
         "state": MappingProxyType(

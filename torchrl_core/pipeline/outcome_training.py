@@ -377,6 +377,10 @@ def _train_outcome_encoder(
 
     enc_cfg = cfg.encoder_config(in_dim=frames.get(cfg.obs_key).shape[-1])
     encoder, heads = enc_cfg.build_encoder(), enc_cfg.build_heads()
+    if encoder.input_normalizer is not None:
+        # fitted once on the training frames (every point of every cloud); a buffer, so it is
+        # saved in encoder.pt and applied wherever the encoder runs
+        encoder.fit_input_normalizer(train_frames.get(cfg.obs_key), repr(cfg.obs_key))
     loss_module = OutcomeRepresentationLoss(
         encoder,
         heads,

@@ -505,6 +505,18 @@ class _Runner:
         enc_cfg = cfg.encoder_config(in_dim=in_dim)
         torch.manual_seed(cfg.seed)
         encoder = enc_cfg.build_encoder()
+        if encoder.input_normalizer is not None:
+            # the same input scaling as the trained encoder's: only the weights differ
+            from torchrl_core.data import build_outcome_frames
+            from torchrl_core.pipeline.outcome_training import _find_stage1_datasets
+
+            frames = build_outcome_frames(
+                _find_stage1_datasets(cfg),
+                cfg.obs_key,
+                window=cfg.window,
+                num_points=cfg.num_points,
+            )
+            encoder.fit_input_normalizer(frames.get(cfg.obs_key), repr(cfg.obs_key))
         save_outcome_encoder(
             path, encoder, enc_cfg, extra={"stage1": asdict(cfg), "untrained": True}
         )
