@@ -764,7 +764,14 @@ def _train_policy(
     loss_module.to(device)
     # one module for the loss (DDP all-reduces its gradients); the module itself when alone
     train_step = ctx.wrap(TrainingStep(policy, loss_module))
-    optimizer = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    # the fused kernel updates every tensor in one pass: 3.5x faster than the per-tensor loop
+    # for the ~170 tensors of a point-cloud policy on a CPU (benchmarks/README.md)
+    optimizer = torch.optim.AdamW(
+        policy.parameters(),
+        lr=cfg.lr,
+        weight_decay=cfg.weight_decay,
+        fused=device.type in ("cpu", "cuda"),
+    )
     from diffusers.optimization import get_cosine_schedule_with_warmup
 
     scheduler = get_cosine_schedule_with_warmup(optimizer, cfg.warmup_steps, total_steps)
