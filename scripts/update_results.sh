@@ -8,7 +8,9 @@ cd "$ROOT"
 PY="${PYTHON:-.venv/bin/python}"
 "$PY" scripts/cell_archive.py save
 studies=("$@")
-[ ${#studies[@]} -eq 0 ] && studies=(cpu ablation_losses ablation_prototypes ablation_encoder ablation_num_demos ablation_source ablation_source_point_cloud)
+# ablation_source_point_cloud is not rebuilt: its 2 kept cells predate the point-cloud gate, whose
+# view (crop, goal marker) and cloud normalisation its config now uses (another fingerprint)
+[ ${#studies[@]} -eq 0 ] && studies=(cpu ablation_losses ablation_prototypes ablation_encoder ablation_num_demos ablation_source)
 for name in "${studies[@]}"; do
   "$PY" -m torchrl_core.cli study --config "$name" --out runs/cpu --finished-only --no-progress > /dev/null
   # the folder's first study (cpu) keeps report/, the others report-<name>/ (study._study_files)

@@ -85,7 +85,11 @@ _DEMO_DEFAULTS: dict[str, Any] = {
 }
 # Demo keys without a default value: part of a setting (hence of fingerprints and demo folder
 # names) only where given, so adding one leaves the studies measured before it untouched.
-_DEMO_OPTIONAL = ("action_free_extra",)
+# ``crop``: the point-cloud crop box by name (required of point-cloud studies); ``goal_visible``:
+# the goal in the observation (the goal marker drawn in clouds, the goal position in ``state``).
+_DEMO_OPTIONAL = ("action_free_extra", "crop", "goal_visible")
+#: the crop boxes a study may name (``demos.crop``)
+STUDY_CROPS = ("workspace", "table")
 _EXTRA_SOURCE_KEYS = {"count", "demonstrator", "remove_robot"}
 _STAGE2_DEFAULTS: dict[str, Any] = {"method": "topk", "num_clusters": 8, "top_k": 3}
 
@@ -286,6 +290,20 @@ class StudyConfig:
         ]:
             if "action_free_extra" in demos:
                 _check_extra_sources(demos["action_free_extra"], where)
+            if "crop" in demos and demos["crop"] not in STUDY_CROPS:
+                raise ValueError(
+                    f"{where}: unknown crop {demos['crop']!r}; accepted values: "
+                    f"{list(STUDY_CROPS)} (WORKSPACE_CROP_BOX / TABLE_CROP_BOX)."
+                )
+            if "goal_visible" in demos and not isinstance(demos["goal_visible"], bool):
+                raise ValueError(f"{where}: goal_visible must be true or false.")
+        if self.obs == "point_cloud" and "crop" not in self.demos:
+            # no silent default: the crop changed with the point-cloud gate (2026-12-18)
+            raise ValueError(
+                "a point-cloud study must name its crop box in demos.crop: 'workspace' (objects "
+                "and gripper; the library's default since the point-cloud gate) or 'table' (the "
+                "whole table and the robot's base, the crop of the studies measured before it)."
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -413,24 +431,40 @@ class _Runner:
     def demo_settings(self, setting: StudySetting) -> dict[str, Any]:
         return {**_DEMO_DEFAULTS, **self.cfg.demos, **setting.demos}
 
+    def view_settings(self, setting: StudySetting) -> dict[str, Any]:
+        """The :class:`~torchrl_core.data.ObservationConfig` fields a setting's demos render with."""
+        from torchrl_core.envs import TABLE_CROP_BOX, WORKSPACE_CROP_BOX
+
+        d = self.demo_settings(setting)
+        visible = bool(d.get("goal_visible", False))
+        view: dict[str, Any] = {"num_points": self.cfg.num_points}
+        if self.cfg.obs == "point_cloud":
+            crop = d.get("crop", "workspace")
+            view["crop_box"] = WORKSPACE_CROP_BOX if crop == "workspace" else TABLE_CROP_BOX
+            view["goal_marker"] = visible
+        else:
+            view["include_goal"] = visible
+        return view
+
+    def state_dim(self, setting: StudySetting) -> int:
+        """The length of ``state`` in a setting's demos (21 with the goal position)."""
+        return 21 if self.view_settings(setting).get("include_goal") else 18
+
     def demos(self, setting: StudySetting) -> tuple[Path, float]:
         d = self.demo_settings(setting)
         obs = ("state",) if self.cfg.obs == "state" else ("point_cloud", "agent_pos", "state")
         root = self.out / "demos" / _key(d, obs, self.cfg.num_points)
         start = time.perf_counter()
-        observation = ObservationConfig(obs=obs, num_points=self.cfg.num_points)
-        visual = ObservationConfig(
-            obs=obs, num_points=self.cfg.num_points, remove_robot=d["action_free_remove_robot"]
-        )
+        view = self.view_settings(setting)
+        observation = ObservationConfig(obs=obs, **view)
+        visual = ObservationConfig(obs=obs, **view, remove_robot=d["action_free_remove_robot"])
         counts = {k: int(d[k]) for k in ("robot", "action_free", "failed")}
         extra = [
             ActionFreeSource(
                 src["count"],
                 demonstrator=DemonstratorConfig(kind=src.get("demonstrator", "expert")),
                 observation=ObservationConfig(
-                    obs=obs,
-                    num_points=self.cfg.num_points,
-                    remove_robot=src.get("remove_robot", False),
+                    obs=obs, **view, remove_robot=src.get("remove_robot", False)
                 ),
             )
             for src in d.get("action_free_extra", [])
@@ -477,7 +511,7 @@ class _Runner:
         start = time.perf_counter()
         s1 = dict(s1)
         if s1.pop("untrained", False):
-            self._untrained_encoder(s1, demos, path)
+            self._untrained_encoder(s1, demos, path, self.state_dim(setting))
         else:
             cfg = OutcomeTrainingConfig(
                 data=[str(demos)],
@@ -493,7 +527,9 @@ class _Runner:
             )
         return path, time.perf_counter() - start
 
-    def _untrained_encoder(self, s1: dict[str, Any], demos: Path, path: Path) -> None:
+    def _untrained_encoder(
+        self, s1: dict[str, Any], demos: Path, path: Path, state_dim: int
+    ) -> None:
         """A frozen, randomly initialised encoder of the same architecture (Figure 6)."""
         from torchrl_core.modules import save_outcome_encoder
         from torchrl_core.pipeline.outcome_training import OutcomeTrainingConfig
@@ -501,7 +537,7 @@ class _Runner:
         cfg = OutcomeTrainingConfig(
             data=[str(demos)], out=str(path.parent), tasks=self.cfg.tasks, **s1
         )
-        in_dim = 18 if cfg.obs_key == "state" else 3
+        in_dim = state_dim if cfg.obs_key == "state" else 3
         enc_cfg = cfg.encoder_config(in_dim=in_dim)
         torch.manual_seed(cfg.seed)
         encoder = enc_cfg.build_encoder()
@@ -637,6 +673,7 @@ class _Runner:
         s3 = {**self.cfg.stage3, **cell.setting.stage3}
         policy_kw = {"obs": self.cfg.obs, **s3.pop("policy", {})}
         policy_kw.setdefault("num_points", 128 if self.cfg.obs == "point_cloud" else 512)
+        policy_kw.setdefault("state_dim", self.state_dim(cell.setting))
         pcfg = PolicyConfig(backbone=backbone, goal=goal, **policy_kw)
         if encoder is not None and goal != "text":
             pcfg.goal_dim = load_outcome_encoder(encoder)[1].embed_dim
