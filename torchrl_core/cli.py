@@ -89,6 +89,18 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--image-size", type=int, default=128, help="render size in pixels")
     p.add_argument("--include-goal", action="store_true", help="add the goal position to 'state'")
+    p.add_argument(
+        "--goal-marker",
+        action="store_true",
+        help="draw the goal site in point clouds and pixels (the goal visible, as in DP3's renders)",
+    )
+    p.add_argument(
+        "--crop",
+        choices=("workspace", "table"),
+        default="workspace",
+        help="point-cloud crop box: workspace (objects and gripper) or table (the whole table and "
+        "the robot's base, the crop before the point-cloud gate)",
+    )
     p.add_argument("--max-episode-steps", type=int, default=300, help="episode horizon (<= 500)")
     p.add_argument(
         "--action-free-demonstrator",
@@ -149,6 +161,7 @@ def _expand_tasks(names: Sequence[str]) -> list[str]:
 
 def _cmd_generate(args: argparse.Namespace) -> int:
     from torchrl_core.data import DemonstratorConfig, ObservationConfig, generate_task_datasets
+    from torchrl_core.envs import TABLE_CROP_BOX, WORKSPACE_CROP_BOX
 
     for flag in ("robot_demos", "action_free_demos", "failed_demos"):
         if getattr(args, flag) < 0:
@@ -163,6 +176,8 @@ def _cmd_generate(args: argparse.Namespace) -> int:
         camera=args.camera,
         image_size=args.image_size,
         include_goal=args.include_goal,
+        goal_marker=args.goal_marker,
+        crop_box=WORKSPACE_CROP_BOX if args.crop == "workspace" else TABLE_CROP_BOX,
     )
     observation = ObservationConfig(**obs_kwargs)
     visual = ObservationConfig(**obs_kwargs, remove_robot=args.action_free_remove_robot)
@@ -460,6 +475,11 @@ def _add_train_policy(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--dispersive-weight", type=float, default=0.0, help="MP1's dispersive term (mp1 only)"
     )
+    p.add_argument(
+        "--no-cloud-normalization",
+        action="store_true",
+        help="feed world coordinates to the PointNet instead of per-axis [-1, 1] (an ablation)",
+    )
     p.add_argument("--max-demos", type=int, default=None, help="robot demos per task (first N)")
     p.add_argument("--epochs", type=int, default=d["epochs"].default)
     p.add_argument("--minutes", type=float, default=None, help="wall-clock budget (stops earlier)")
@@ -500,6 +520,7 @@ def _cmd_train_policy(args: argparse.Namespace) -> int:
         n_action_steps=args.n_action_steps,
         num_points=args.num_points,
         dispersive_weight=args.dispersive_weight,
+        cloud_normalization=not args.no_cloud_normalization,
         overrides={"down_dims": tuple(args.down_dims)} if args.down_dims else {},
     )
     if args.encoder and policy.goal != "text":
