@@ -272,3 +272,15 @@ def test_short_training_on_one_easy_task_lowers_the_loss(cloud_demos, tmp_path):
     assert len(rows) >= 50
     first, last = np.mean(rows[:5]), np.mean(rows[-10:])
     assert last < 0.5 * first
+
+
+def test_encoder_reads_the_cloud_size_it_was_trained_on():
+    cfg = encoder_preset("cpu", num_points=32)
+    f_phi = cfg.build_encoder()
+    clouds = torch.rand(3, 64, 3)
+    # a 64-point env cloud and the 32-point Stage-I cloud give the same z (the FPS prefix)
+    torch.testing.assert_close(f_phi(clouds), f_phi(clouds[:, :32]))
+    with pytest.raises(ValueError, match="reads 32-point clouds; got shape \\(3, 16, 3\\)"):
+        f_phi(clouds[:, :16])
+    with pytest.raises(ValueError, match="num_points is a setting of the 'pointnet' backbone"):
+        encoder_preset("state", in_dim=18, num_points=32)

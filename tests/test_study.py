@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -12,6 +13,7 @@ from torchrl_core.pipeline.results import CellResult
 from torchrl_core.pipeline.study import (
     SHIPPED_STUDIES,
     StudyConfig,
+    _Runner,
     _setting_comparisons,
     load_study_config,
     parse_method,
@@ -116,6 +118,7 @@ def test_shipped_configs_load_and_expand():
     sizes = {name: len(study_cells(load_study_config(name))) for name in SHIPPED_STUDIES}
     assert sizes["quickstart"] == 3  # one multi-task policy per method
     assert sizes["cpu"] == 6 * 3  # 6 methods x 3 seeds, multi-task
+    assert sizes["point_cloud_hard"] == 2 * 6  # 2 methods x 6 tasks, one policy per task
     cfg = load_study_config("ablation_losses")
     methods = [c.report_method(len(cfg.settings)) for c in study_cells(cfg)]
     assert "mp1+core [w/o L_ttg]" in methods and "mp1+random_goal" in methods
@@ -124,6 +127,23 @@ def test_shipped_configs_load_and_expand():
         cfg = load_study_config(name)
         labels = {c.report_method(len(cfg.settings)) for c in study_cells(cfg)}
         assert set(cfg.paper_reference or {}) <= labels, name
+
+
+def test_point_cloud_studies_name_their_crop_and_goal_visibility():
+    base = dict(name="pc", tasks=["reach"], methods=["mp1"], obs="point_cloud")
+    with pytest.raises(ValueError, match="must name its crop box in demos.crop"):
+        StudyConfig(**base)
+    with pytest.raises(ValueError, match="unknown crop 'tight'"):
+        StudyConfig(**base, demos={"crop": "tight"})
+    with pytest.raises(ValueError, match="goal_visible must be true or false"):
+        StudyConfig(**base, demos={"crop": "table", "goal_visible": "yes"})
+    cfg = StudyConfig(**base, demos={"crop": "workspace", "goal_visible": True})
+    view = _Runner(cfg, Path("unused"), progress=False).view_settings(cfg.settings[0])
+    assert view["goal_marker"] is True and view["crop_box"][1] == (0.3, 1.0)
+    state = StudyConfig(name="s", tasks=["reach"], methods=["mp1"], demos={"goal_visible": True})
+    runner = _Runner(state, Path("unused"), progress=False)
+    assert runner.view_settings(state.settings[0])["include_goal"] is True
+    assert runner.state_dim(state.settings[0]) == 21
 
 
 def test_source_study_reuses_the_cpu_cells_and_no_point_cloud_folder(tmp_path):

@@ -469,9 +469,19 @@ def _add_train_policy(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--prototypes", default=None, help="Stage-II prototype bank (prototype goals)")
     p.add_argument("--num-points", type=int, default=512, help="points per cloud")
-    p.add_argument("--horizon", type=int, default=16, help="H, actions per chunk")
+    p.add_argument(
+        "--horizon",
+        type=int,
+        default=None,
+        help="H, actions per chunk (default: 4 on point clouds, 16 on state)",
+    )
     p.add_argument("--n-obs-steps", type=int, default=2, help="T_o, observation steps")
-    p.add_argument("--n-action-steps", type=int, default=8, help="actions executed per chunk")
+    p.add_argument(
+        "--n-action-steps",
+        type=int,
+        default=None,
+        help="actions executed per chunk (default: 3 on point clouds, 8 on state)",
+    )
     p.add_argument(
         "--dispersive-weight", type=float, default=0.0, help="MP1's dispersive term (mp1 only)"
     )

@@ -66,6 +66,8 @@ class OutcomeEncoder(nn.Module):
             observation first (a point cloud's x, y, z each mapped to ``[-1, 1]``), or ``None``.
             Its ranges are buffers: fitted once on the Stage-I demos, saved in ``encoder.pt``
             and applied wherever the encoder runs (env transforms, replay buffers, Stage II).
+        num_points: read the first ``num_points`` points of each cloud ``[..., N, C]`` (the
+            FPS subset of the size Stage I trained on), or ``None`` for the whole cloud.
 
     Examples:
         >>> import torch
@@ -84,6 +86,7 @@ class OutcomeEncoder(nn.Module):
         embed_dim: int = 64,
         feature_dim: int | None = None,
         input_normalizer: RangeNormalizer | None = None,
+        num_points: int | None = None,
     ) -> None:
         super().__init__()
         if feature_dim is None:
@@ -101,9 +104,17 @@ class OutcomeEncoder(nn.Module):
         self.feature_dim = int(feature_dim)
         self.projection = nn.Linear(self.feature_dim, self.embed_dim)
         self.input_normalizer = input_normalizer
+        self.num_points = num_points
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """Returns the unit-norm outcome embedding ``z`` of shape ``[..., embed_dim]``."""
+        if self.num_points is not None:
+            if obs.dim() < 2 or obs.shape[-2] < self.num_points:
+                raise ValueError(
+                    f"this outcome encoder reads {self.num_points}-point clouds; got shape "
+                    f"{tuple(obs.shape)}. Give it clouds of at least {self.num_points} points."
+                )
+            obs = obs[..., : self.num_points, :]
         if self.input_normalizer is not None and bool(self.input_normalizer.fitted):
             obs = self.input_normalizer(obs)
         return F.normalize(self.projection(self.backbone(obs)), dim=-1)
@@ -217,6 +228,9 @@ class OutcomeEncoderConfig:
             of the state vector (required for ``"state"``).
         use_layernorm: LayerNorm after the backbone's linear layers.
         head_hidden: hidden width of the auxiliary heads.
+        num_points: the points per cloud the encoder reads (``"pointnet"`` only): a larger
+            cloud is cut to its first ``num_points`` points (a farthest-point-sampled cloud's
+            prefix is its own FPS subset), a smaller one refused; ``None`` reads any size.
         normalize_input: give the encoder an input normaliser (per point axis, or per state
             entry), fitted on the Stage-I demos before training (the ``cpu`` and ``paper``
             presets do, as the authors' release and DP3 normalise clouds; older encoders,
@@ -240,6 +254,7 @@ class OutcomeEncoderConfig:
     in_dim: int | None = None
     use_layernorm: bool = True
     head_hidden: int = 64
+    num_points: int | None = None
     normalize_input: bool = False
 
     def __post_init__(self) -> None:
@@ -261,6 +276,10 @@ class OutcomeEncoderConfig:
                 )
             object.__setattr__(self, "in_dim", 3)
         _positive("in_dim", self.in_dim)
+        if self.num_points is not None:
+            _positive("num_points", self.num_points)
+            if self.backbone != "pointnet":
+                raise ValueError("num_points is a setting of the 'pointnet' backbone.")
 
     def build_backbone(self) -> nn.Module:
         """A fresh backbone of this config (random weights)."""
@@ -274,7 +293,9 @@ class OutcomeEncoderConfig:
     def build_encoder(self) -> OutcomeEncoder:
         """A fresh :class:`OutcomeEncoder` of this config (random weights)."""
         norm = RangeNormalizer(self.in_dim) if self.normalize_input else None
-        return OutcomeEncoder(self.build_backbone(), self.embed_dim, self.feature_dim, norm)
+        return OutcomeEncoder(
+            self.build_backbone(), self.embed_dim, self.feature_dim, norm, self.num_points
+        )
 
     def build_heads(self) -> OutcomeHeads:
         """Fresh :class:`OutcomeHeads` matching this config's ``embed_dim``."""

@@ -204,6 +204,10 @@ class OutcomeTrainingConfig:
         overrides = {"obs_key": self.obs_key, **self.encoder}
         if self.preset == "state" or overrides.get("backbone") == "state":
             overrides.setdefault("in_dim", in_dim)
+        elif self.num_points is not None:
+            # the encoder reads the cloud size it was trained on wherever it runs (z_t of a
+            # 512-point policy env and z_goal of Stage II alike), not whatever it is handed
+            overrides.setdefault("num_points", self.num_points)
         return encoder_preset(self.preset, **overrides)
 
 

@@ -39,6 +39,7 @@ from torchrl_core.objectives import DiffusionChunkLoss, MeanFlowLoss
 
 __all__ = [
     "BACKBONE_NAMES",
+    "CHUNK_DEFAULTS",
     "GOAL_METHODS",
     "OBSERVATIONS",
     "POLICY_PRESETS",
@@ -64,6 +65,9 @@ OBSERVATIONS: dict[str, tuple[str, ...]] = {
     "point_cloud": ("point_cloud", "agent_pos"),
     "state": ("state",),
 }
+
+#: observation -> default (horizon, executed actions) of a chunk
+CHUNK_DEFAULTS: dict[str, tuple[int, int]] = {"point_cloud": (4, 3), "state": (16, 8)}
 
 #: model sizes: ``cpu`` fits 2 CPU threads; ``paper`` is DP3 / MP1's (use a GPU).
 POLICY_PRESETS: dict[str, dict[str, Any]] = {
@@ -98,8 +102,9 @@ class PolicyConfig:
         obs: ``"point_cloud"`` (point cloud + agent_pos, as DP3) or ``"state"``.
         preset: model sizes, one of :data:`POLICY_PRESETS`.
         horizon, n_obs_steps, n_action_steps: ``H``, ``T_o`` and the executed actions per chunk.
-            The defaults are DP3's current 16 / 2 / 8 (the DP3 and MP1 papers used 4 / 2 / 3 and
-            4 / 2 / 4).
+            Unset, they follow :data:`CHUNK_DEFAULTS`: DP3's Meta-World 4 / 2 / 3 on point clouds
+            (what passed the point-cloud gate, ``docs/results/point_cloud_gate``), DP3's current
+            code's 16 / 2 / 8 on ``state`` (what the state studies were measured with).
         num_points: points per cloud the policy (and ``z_t``) reads: the prefix of the stored
             farthest-point-sampled cloud, or the env's cloud size at evaluation.
         action_dim: size of the action (4 in Meta-World).
@@ -134,7 +139,11 @@ class PolicyConfig:
         (384, False)
         >>> PolicyConfig(overrides={"pc_out": 32}).sizes["pc_out"]
         32
-        >>> PolicyConfig(horizon=8)
+        Chunks default to DP3's Meta-World 4 / 2 / 3 on point clouds, 16 / 2 / 8 on state:
+
+        >>> PolicyConfig().horizon, PolicyConfig().n_action_steps, cfg.horizon
+        (4, 3, 16)
+        >>> PolicyConfig(obs="state", horizon=8)
         Traceback (most recent call last):
         ...
         ValueError: horizon (8) must cover the executed actions: it needs >= n_obs_steps - 1 + n_action_steps = 9.
@@ -144,9 +153,9 @@ class PolicyConfig:
     goal: str = "none"
     obs: str = "point_cloud"
     preset: str = "cpu"
-    horizon: int = 16
+    horizon: int | None = None
     n_obs_steps: int = 2
-    n_action_steps: int = 8
+    n_action_steps: int | None = None
     num_points: int = 512
     action_dim: int = 4
     state_dim: int = 18
@@ -162,6 +171,10 @@ class PolicyConfig:
         _choice("goal", self.goal, tuple(GOAL_METHODS))
         _choice("obs", self.obs, tuple(OBSERVATIONS))
         _choice("preset", self.preset, tuple(POLICY_PRESETS))
+        if self.horizon is None:
+            self.horizon = CHUNK_DEFAULTS[self.obs][0]
+        if self.n_action_steps is None:
+            self.n_action_steps = CHUNK_DEFAULTS[self.obs][1]
         for name in ("horizon", "n_obs_steps", "n_action_steps", "num_points", "action_dim"):
             check_positive_int(name, getattr(self, name))
         if self.horizon < self.n_obs_steps - 1 + self.n_action_steps:

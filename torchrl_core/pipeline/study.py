@@ -73,6 +73,7 @@ SHIPPED_STUDIES = (
     "ablation_encoder",
     "ablation_source",
     "ablation_source_point_cloud",
+    "point_cloud_hard",
 )
 
 _DEMO_DEFAULTS: dict[str, Any] = {
@@ -672,7 +673,8 @@ class _Runner:
         demos, encoder, prototypes, timings = self.shared_artefacts(cell)
         s3 = {**self.cfg.stage3, **cell.setting.stage3}
         policy_kw = {"obs": self.cfg.obs, **s3.pop("policy", {})}
-        policy_kw.setdefault("num_points", 128 if self.cfg.obs == "point_cloud" else 512)
+        # 512 points: what passed the point-cloud gate (docs/results/point_cloud_gate)
+        policy_kw.setdefault("num_points", 512)
         policy_kw.setdefault("state_dim", self.state_dim(cell.setting))
         pcfg = PolicyConfig(backbone=backbone, goal=goal, **policy_kw)
         if encoder is not None and goal != "text":
