@@ -50,7 +50,9 @@ def _frames(num_points: int, episodes: int = 10, steps: int = 150) -> list[Tenso
     return out
 
 
-def _setup(num_points: int, horizon: int, n_action_steps: int, batch: int, backbone: str):
+def _setup(
+    num_points: int, horizon: int, n_action_steps: int, batch: int, fused: int, backbone: str
+):
     cfg = PolicyConfig(
         backbone=backbone,
         obs="point_cloud",
@@ -71,7 +73,8 @@ def _setup(num_points: int, horizon: int, n_action_steps: int, batch: int, backb
         seed=0,
     )
     policy, loss = build_policy(cfg, norm)
-    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+    # fused: what train_policy uses (one kernel for every tensor); 0: the per-tensor loop
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4, fused=bool(fused))
     return policy, loss, buffer, opt
 
 
@@ -167,14 +170,14 @@ def main() -> None:
         "--cells",
         nargs="+",
         default=[
-            "512,16,8,64",
-            "512,16,8,32",
-            "512,4,3,64",
-            "512,4,3,32",
-            "256,4,3,64",
-            "128,4,3,64",
+            "512,16,8,64,0",
+            "512,4,3,64,0",
+            "512,4,3,64,1",
+            "512,4,3,32,1",
+            "256,4,3,64,1",
+            "128,4,3,64,1",
         ],
-        help="points,horizon,n_action_steps,batch",
+        help="points,horizon,n_action_steps,batch,fused (1: fused AdamW, as train_policy)",
     )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -184,20 +187,21 @@ def main() -> None:
         f"# {args.backbone}, cpu preset, {args.threads} torch threads; float32 matmul peak {peak / 1e9:.1f} GFLOP/s"
     )
     print(
-        "| points | horizon | executed | batch | it/s | ratio | GFLOP/step | GFLOP/s | % of peak |"
+        "| points | horizon | executed | batch | fused AdamW | it/s | ratio | GFLOP/step | "
+        "GFLOP/s | % of peak |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     base = None
     for cell in cells:
         its = iterations_per_second(cell, args.steps, args.backbone)
         base = base or its
         fl = step_flops(cell, args.backbone)
         print(
-            f"| {cell[0]} | {cell[1]} | {cell[2]} | {cell[3]} | {its:.2f} | {its / base:.2f}x | {fl / 1e9:.2f} | {fl * its / 1e9:.1f} | {100 * fl * its / peak:.0f}% |",
+            f"| {cell[0]} | {cell[1]} | {cell[2]} | {cell[3]} | {'yes' if cell[4] else 'no'} | {its:.2f} | {its / base:.2f}x | {fl / 1e9:.2f} | {fl * its / 1e9:.1f} | {100 * fl * its / peak:.0f}% |",
             flush=True,
         )
     print("\nTime split of one step (ms):")
-    for cell in (cells[0], cells[2] if len(cells) > 2 else cells[0]):
+    for cell in (cells[0], cells[2] if len(cells) > 2 else cells[-1]):
         parts = profile(cell, args.steps, args.backbone)
         total = sum(parts.values())
         print(

@@ -90,9 +90,10 @@ def _copy_tutorials(app) -> None:
 
 
 def _reports_are_orphans(app, docname: str, source: list[str]) -> None:
-    """Study reports (results/*/report.md) are written by the study runner and linked from
-    results/README.md, not listed in a toctree."""
-    if docname.startswith("results/") and docname.endswith("/report"):
+    """Study reports (results/*/report.md) and the pages of result folders (results/*/README.md,
+    results/*/results.md) are written beside their cells and linked from results/README.md, not
+    listed in a toctree."""
+    if docname.startswith("results/") and docname != "results/README":
         source[0] = "---\norphan: true\n---\n" + source[0]
 
 

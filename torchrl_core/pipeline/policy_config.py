@@ -139,6 +139,7 @@ class PolicyConfig:
         (384, False)
         >>> PolicyConfig(overrides={"pc_out": 32}).sizes["pc_out"]
         32
+
         Chunks default to DP3's Meta-World 4 / 2 / 3 on point clouds, 16 / 2 / 8 on state:
 
         >>> PolicyConfig().horizon, PolicyConfig().n_action_steps, cfg.horizon
