@@ -118,18 +118,33 @@ def test_cloud_normaliser_is_per_axis_and_refuses_a_flat_axis():
     ObsActionNormalizer().fit(TensorDict({"state": pad}, [20]), ["state"])
 
 
+def _tiny_cloud_config(num_points: int) -> PolicyConfig:
+    return PolicyConfig(
+        obs="point_cloud",
+        num_points=num_points,
+        horizon=4,
+        n_action_steps=3,
+        overrides={"down_dims": (16, 32), "pc_hidden": (8, 16)},
+    )
+
+
+def _cloud_batch(num_points: int) -> TensorDict:
+    """Two windows of 2 observation steps, as the env's history holds them."""
+    return TensorDict(
+        {
+            ("observation", "point_cloud"): torch.rand(2, 2, num_points, 3),
+            ("observation", "agent_pos"): torch.rand(2, 2, 9),
+        },
+        [2],
+    )
+
+
 def test_non_finite_clouds_are_refused_by_name():
     clouds = torch.rand(4, 16, 3)
     clouds[1, 3, 0] = float("nan")
     with pytest.raises(ValueError, match=r"'point_cloud'.*1 of its vectors hold NaN or inf"):
         ObsActionNormalizer().fit(TensorDict({"point_cloud": clouds}, [4]), ["point_cloud"])
-    cfg = PolicyConfig(
-        obs="point_cloud",
-        num_points=16,
-        horizon=4,
-        n_action_steps=3,
-        overrides={"down_dims": (16, 32), "pc_hidden": (8, 16)},
-    )
+    cfg = _tiny_cloud_config(16)
     frames = TensorDict(
         {
             "point_cloud": torch.rand(8, 16, 3),
@@ -139,34 +154,16 @@ def test_non_finite_clouds_are_refused_by_name():
         [8],
     )
     policy, _ = build_policy(cfg, ObsActionNormalizer().fit(frames, cfg.normalized_keys))
-    batch = TensorDict(
-        {
-            ("observation", "point_cloud"): torch.rand(2, 2, 16, 3),
-            ("observation", "agent_pos"): torch.rand(2, 2, 9),
-        },
-        [2],
-    )
+    batch = _cloud_batch(16)
     batch["observation", "point_cloud"][0, 1, 2, 1] = float("inf")
     with pytest.raises(ValueError, match="'point_cloud'.*NaN or inf"):
         policy(batch)
 
 
 def test_a_policy_refuses_clouds_of_another_size():
-    cfg = PolicyConfig(
-        obs="point_cloud",
-        num_points=32,
-        horizon=4,
-        n_action_steps=3,
-        overrides={"down_dims": (16, 32), "pc_hidden": (8, 16)},
-    )
+    cfg = _tiny_cloud_config(32)
     policy, _ = build_policy(cfg)
-    batch = TensorDict(
-        {
-            ("observation", "point_cloud"): torch.rand(2, 2, 64, 3),
-            ("observation", "agent_pos"): torch.rand(2, 2, 9),
-        },
-        [2],
-    )
+    batch = _cloud_batch(64)
     with pytest.raises(ValueError, match="has 64 points per cloud.*trained on 32-point clouds"):
         policy.obs_encoder({k: batch["observation", k] for k in ("point_cloud", "agent_pos")})
 

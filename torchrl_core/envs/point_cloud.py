@@ -409,8 +409,7 @@ class DepthCamera:
         For diagnostics (how much of a cloud is the robot, what a crop keeps): the labels come
         from the segmentation the depth pass draws anyway.
         """
-        pts, robot = self._points(data, remove_robot=False, label_robot=True)
-        return pts, robot
+        return self._points(data, remove_robot=False, label_robot=True)
 
     def _points(
         self, data: mujoco.MjData, *, remove_robot: bool, label_robot: bool
