@@ -16,14 +16,34 @@ sampler's cost is the real one), and reports, side by side in one run:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
 
 import torch
 from tensordict import TensorDict
 
 from torchrl_core.data import ChunkWindowBuffer
-from torchrl_core.modules import ObsActionNormalizer
+from torchrl_core.modules import ObsActionNormalizer, PointNetEncoder, unet1d
 from torchrl_core.pipeline import PolicyConfig, build_policy
+
+
+def _amax_forward(self, points: torch.Tensor) -> torch.Tensor:
+    return self.projection(self.point_mlp(points).amax(dim=-2))
+
+
+@contextlib.contextmanager
+def kernels(current: bool):
+    """``current=False`` restores the kernels before the speed work of issue 19 for an A/B in one
+    run: oneDNN convolutions at every length (no matmul path) and an ``amax`` point pool."""
+    if current:
+        yield
+        return
+    saved = unet1d._MATMUL_CONV_MAX_LENGTH, PointNetEncoder.forward
+    unet1d._MATMUL_CONV_MAX_LENGTH, PointNetEncoder.forward = 0, _amax_forward
+    try:
+        yield
+    finally:
+        unet1d._MATMUL_CONV_MAX_LENGTH, PointNetEncoder.forward = saved
 
 
 def _frames(num_points: int, episodes: int = 10, steps: int = 150) -> list[TensorDict]:
@@ -51,7 +71,13 @@ def _frames(num_points: int, episodes: int = 10, steps: int = 150) -> list[Tenso
 
 
 def _setup(
-    num_points: int, horizon: int, n_action_steps: int, batch: int, fused: int, backbone: str
+    num_points: int,
+    horizon: int,
+    n_action_steps: int,
+    batch: int,
+    fused: int,
+    current_kernels: int,
+    backbone: str,
 ):
     cfg = PolicyConfig(
         backbone=backbone,
@@ -89,12 +115,13 @@ def _step(policy, loss, buffer, opt) -> None:
 
 def iterations_per_second(cell: tuple, steps: int, backbone: str) -> float:
     policy, loss, buffer, opt = _setup(*cell, backbone)
-    for _ in range(3):
-        _step(policy, loss, buffer, opt)
-    t = time.perf_counter()
-    for _ in range(steps):
-        _step(policy, loss, buffer, opt)
-    return steps / (time.perf_counter() - t)
+    with kernels(bool(cell[5])):
+        for _ in range(3):
+            _step(policy, loss, buffer, opt)
+        t = time.perf_counter()
+        for _ in range(steps):
+            _step(policy, loss, buffer, opt)
+        return steps / (time.perf_counter() - t)
 
 
 def profile(cell: tuple, steps: int, backbone: str) -> dict[str, float]:
@@ -103,6 +130,12 @@ def profile(cell: tuple, steps: int, backbone: str) -> dict[str, float]:
     parts = dict.fromkeys(
         ["sample", "obs encoder", "denoiser + loss", "backward", "optimiser"], 0.0
     )
+    with kernels(bool(cell[5])):
+        _profile_steps(policy, loss, buffer, opt, steps, parts)
+    return parts
+
+
+def _profile_steps(policy, loss, buffer, opt, steps: int, parts: dict[str, float]) -> None:
     for i in range(steps + 3):
         t0 = time.perf_counter()
         batch = buffer.sample()
@@ -134,7 +167,6 @@ def profile(cell: tuple, steps: int, backbone: str) -> dict[str, float]:
         if i >= 3:
             for k, dt in zip(parts, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=True):
                 parts[k] += dt * 1000 / steps
-    return parts
 
 
 def step_flops(cell: tuple, backbone: str) -> float:
@@ -142,7 +174,7 @@ def step_flops(cell: tuple, backbone: str) -> float:
 
     policy, loss, buffer, opt = _setup(*cell, backbone)
     batch = buffer.sample()
-    with FlopCounterMode(display=False) as counter:
+    with kernels(bool(cell[5])), FlopCounterMode(display=False) as counter:
         out = loss(policy.loss_inputs(batch))
         sum(v for k, v in out.items() if k.startswith("loss_")).backward()
     return float(counter.get_total_flops())
@@ -170,14 +202,17 @@ def main() -> None:
         "--cells",
         nargs="+",
         default=[
-            "512,16,8,64,0",
-            "512,4,3,64,0",
-            "512,4,3,64,1",
-            "512,4,3,32,1",
-            "256,4,3,64,1",
-            "128,4,3,64,1",
+            "512,16,8,64,0,0",
+            "512,4,3,64,0,0",
+            "512,4,3,64,1,0",
+            "512,4,3,64,1,1",
+            "512,4,3,32,1,1",
+            "256,4,3,64,1,1",
+            "128,4,3,64,1,1",
         ],
-        help="points,horizon,n_action_steps,batch,fused (1: fused AdamW, as train_policy)",
+        help="points,horizon,n_action_steps,batch,fused,kernels (fused 1: fused AdamW, as "
+        "train_policy; kernels 1: today's matmul convolutions at short lengths and max pool, "
+        "0: oneDNN everywhere and amax, as before)",
     )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -187,21 +222,25 @@ def main() -> None:
         f"# {args.backbone}, cpu preset, {args.threads} torch threads; float32 matmul peak {peak / 1e9:.1f} GFLOP/s"
     )
     print(
-        "| points | horizon | executed | batch | fused AdamW | it/s | ratio | GFLOP/step | "
-        "GFLOP/s | % of peak |"
+        "| points | horizon | executed | batch | fused AdamW | kernels | it/s | ratio | "
+        "GFLOP/step | GFLOP/s | % of peak |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     base = None
     for cell in cells:
         its = iterations_per_second(cell, args.steps, args.backbone)
         base = base or its
         fl = step_flops(cell, args.backbone)
         print(
-            f"| {cell[0]} | {cell[1]} | {cell[2]} | {cell[3]} | {'yes' if cell[4] else 'no'} | {its:.2f} | {its / base:.2f}x | {fl / 1e9:.2f} | {fl * its / 1e9:.1f} | {100 * fl * its / peak:.0f}% |",
+            f"| {cell[0]} | {cell[1]} | {cell[2]} | {cell[3]} | {'yes' if cell[4] else 'no'} | {'now' if cell[5] else 'before'} | {its:.2f} | {its / base:.2f}x | {fl / 1e9:.2f} | {fl * its / 1e9:.1f} | {100 * fl * its / peak:.0f}% |",
             flush=True,
         )
     print("\nTime split of one step (ms):")
-    for cell in (cells[0], cells[2] if len(cells) > 2 else cells[-1]):
+    for cell in (
+        cells[0],
+        cells[2] if len(cells) > 2 else cells[-1],
+        cells[min(3, len(cells) - 1)],
+    ):
         parts = profile(cell, args.steps, args.backbone)
         total = sum(parts.values())
         print(

@@ -57,10 +57,45 @@ class SinusoidalTimeEmbedding(nn.Module):
         return self.mlp(torch.cat([angles.sin(), angles.cos()], dim=-1))
 
 
+#: Longest sequence on which :class:`_SameConv1d` multiplies unfolded windows instead of calling
+#: oneDNN. Measured on a 2-core AVX2 CPU, one thread, batch 64, kernel 5, forward + backward:
+#: 2.2-3.6x faster at length 1, 1.4-2.1x at 2, 1.1-1.5x at 4, 0.9-1.1x at 8 (benchmarks/README.md).
+_MATMUL_CONV_MAX_LENGTH = 4
+
+
+class _SameConv1d(nn.Conv1d):
+    """``nn.Conv1d`` with odd kernel and "same" padding, computed as one matmul on short CPU inputs.
+
+    With horizon 4 the UNet's inner levels run at lengths 2 and 1, where oneDNN's direct
+    convolution spends most of its time on set-up and on the zero padding. There, taps that can
+    only ever meet padding are dropped (``min(k // 2, L - 1)`` on each side of the centre) and the
+    rest is an unfold followed by a matmul, which is the same sum of products. Same parameters
+    and state dict as ``nn.Conv1d``; other devices and longer inputs use ``nn.Conv1d`` itself.
+    """
+
+    def __init__(self, in_ch: int, out_ch: int, kernel_size: int) -> None:
+        if kernel_size % 2 == 0:
+            raise ValueError(f"kernel_size must be odd for 'same' padding, got {kernel_size}.")
+        super().__init__(in_ch, out_ch, kernel_size, padding=kernel_size // 2)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        length = x.shape[-1]
+        if x.device.type != "cpu" or length > _MATMUL_CONV_MAX_LENGTH:
+            return super().forward(x)
+        centre = self.kernel_size[0] // 2
+        reach = min(centre, length - 1)
+        weight = self.weight[..., centre - reach : centre + reach + 1]
+        windows = F.pad(x, (reach, reach)).unfold(-1, 2 * reach + 1, 1)  # [N, C, L, taps]
+        n = x.shape[0]
+        cols = windows.permute(0, 2, 1, 3).reshape(n * length, -1)
+        out = torch.addmm(self.bias, cols, weight.reshape(self.out_channels, -1).t())
+        return out.reshape(n, length, self.out_channels).transpose(1, 2)
+
+
 class _ConvBlock(nn.Sequential):
     def __init__(self, in_ch: int, out_ch: int, kernel_size: int, n_groups: int) -> None:
         super().__init__(
-            nn.Conv1d(in_ch, out_ch, kernel_size, padding=kernel_size // 2),
+            _SameConv1d(in_ch, out_ch, kernel_size),
             nn.GroupNorm(n_groups, out_ch),
             nn.Mish(),
         )
