@@ -119,7 +119,11 @@ def test_policy_config_validation():
         PolicyConfig(horizon=4, n_obs_steps=2, n_action_steps=8)
     with pytest.raises(ValueError, match="unknown model-size override"):
         PolicyConfig(overrides={"width": 3})
-    assert PolicyConfig(goal="text").goal_dim == 384
+    assert PolicyConfig(goal="text").z_goal_dim == 384
+    assert (
+        PolicyConfig(goal="text_only").z_goal_dim == 384
+        and not PolicyConfig(goal="text_only").needs_z_t
+    )
     cfg = PolicyConfig(backbone="mp1", goal="no_z_goal")
     assert cfg.needs_z_t and cfg.goal_source is None and cfg.num_inference_steps == 1
     assert PolicyConfig.from_dict(cfg.to_dict()) == cfg

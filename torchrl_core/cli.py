@@ -533,7 +533,7 @@ def _cmd_train_policy(args: argparse.Namespace) -> int:
         cloud_normalization=not args.no_cloud_normalization,
         overrides={"down_dims": tuple(args.down_dims)} if args.down_dims else {},
     )
-    if args.encoder and policy.goal != "text":
+    if args.encoder:  # z_t's size (and z_goal's, for the prototype methods)
         from torchrl_core.modules import load_outcome_encoder
 
         policy.goal_dim = load_outcome_encoder(args.encoder)[1].embed_dim

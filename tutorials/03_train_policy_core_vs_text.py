@@ -15,8 +15,8 @@
 #
 # **What you will learn**
 #
-# - how Stage III conditions a chunk policy on `[obs; z_t; z_goal]` (CORE) or `[obs; z_goal]`
-#   with a sentence embedding of the instruction as `z_goal` (the "+TEXT" baseline);
+# - how Stage III conditions a chunk policy on `[obs; z_t; z_goal]`, with the goal prototype
+#   (CORE) or a sentence embedding of the instruction (the paper's "+TEXT" baseline) as `z_goal`;
 # - the training loop written out by hand: TorchRL replay buffer of demo windows, policy, loss,
 #   optimiser, EMA;
 # - the same training in one call with `train_policy`, and loading its `policy.pt`;
@@ -130,8 +130,9 @@ print({k: round(v, 3) for k, v in stage1.diagnostics.items() if k in ("ttg_mae",
 # %% [markdown]
 # ## Two policies that differ only in their goal
 # `PolicyConfig(goal=...)` picks the condition: `"core"` reads the current outcome embedding
-# `z_t` and the prototype `z_goal` (64-d); `"text"` reads a frozen all-MiniLM-L6-v2 embedding of
-# the instruction as `z_goal` (384-d) and no `z_t`. Backbone, sizes and loss are the same.
+# `z_t` and the prototype `z_goal` (64-d); `"text"`, the paper's +TEXT, reads the same `z_t` and a
+# frozen all-MiniLM-L6-v2 embedding of the instruction as `z_goal` (384-d). Backbone, sizes, loss
+# and `z_t` are the same: the two differ only in the goal vector. (`"text_only"` would drop `z_t`.)
 
 
 # %%
@@ -150,7 +151,7 @@ def policy_config(goal):
 core_cfg, text_cfg = policy_config("core"), policy_config("text")
 print(f"core: z_t={core_cfg.needs_z_t}, goal_dim={core_cfg.goal_dim}")
 instruction = TASK_INSTRUCTIONS[resolve_task_name(TASK)]
-print(f"text: z_t={text_cfg.needs_z_t}, goal_dim={text_cfg.goal_dim}, instruction {instruction!r}")
+print(f"text: z_t={text_cfg.needs_z_t}, z_goal_dim={text_cfg.z_goal_dim}, instruction {instruction!r}")
 
 # %% [markdown]
 # ## CORE, the training loop by hand
@@ -219,8 +220,8 @@ print(f"CORE: last loss {np.mean(core_losses[-20:]):.4f}")
 # ## TEXT, with the packaged `train_policy`
 # The same settings (steps, batch, schedule, EMA, seed), with data discovery, the goal cache,
 # resumable checkpoints and a self-contained `policy.pt` on top. For `goal="text"` it embeds the
-# instruction itself; for CORE it would take `encoder=` and `prototypes=` (the two files written
-# above). Its losses go to TorchRL's CSV logger.
+# instruction itself and reads `z_t` from `encoder=` (the file written above); for CORE it would
+# take `prototypes=` as well. Its losses go to TorchRL's CSV logger.
 
 # %%
 text_run = train_policy(
@@ -229,6 +230,7 @@ text_run = train_policy(
         out=str(root / "text"),
         tasks=[TASK],
         policy=text_cfg,
+        encoder=str(stage1.encoder_path),
         epochs=epochs,
         batch_size=BATCH_SIZE,
         lr=LR,

@@ -38,7 +38,8 @@ class GoalConditionedChunkPolicy(TensorDictModuleBase):
     Keyword Args:
         obs_keys: the observation entries of the history to normalise and encode.
         history_key: the sub-tensordict holding the histories.
-        z_t_key, z_goal_key, out_key: entry names.
+        z_t_key, z_goal_key, task_id_key, out_key: entry names (``task_id_key`` is read when
+            the goal module appends the task one-hot, in multi-task training).
 
     Examples:
         >>> import torch
@@ -69,6 +70,7 @@ class GoalConditionedChunkPolicy(TensorDictModuleBase):
         history_key: str = "observation",
         z_t_key: str = "z_t",
         z_goal_key: NestedKey = "z_goal",
+        task_id_key: NestedKey = "task_id",
         out_key: NestedKey = "action_chunk",
     ) -> None:
         super().__init__()
@@ -80,12 +82,15 @@ class GoalConditionedChunkPolicy(TensorDictModuleBase):
         )
         self.obs_keys = list(obs_keys)
         self.history_key, self.z_t_key, self.z_goal_key = history_key, z_t_key, z_goal_key
+        self.task_id_key = task_id_key
         needs = goal.needs
         self.in_keys = [(history_key, k) for k in self.obs_keys]
         if needs["z_t"]:
             self.in_keys.append((history_key, z_t_key))
         if needs["z_goal"]:
             self.in_keys.append(z_goal_key)
+        if needs.get("task_id"):
+            self.in_keys.append(task_id_key)
         self.out_keys = [out_key]
 
     def _required(self, tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
@@ -112,7 +117,8 @@ class GoalConditionedChunkPolicy(TensorDictModuleBase):
             else None
         )
         z_goal = self._required(tensordict, self.z_goal_key) if needs["z_goal"] else None
-        return self.goal(self.obs_encoder(history), z_t, z_goal)
+        task = self._required(tensordict, self.task_id_key) if needs.get("task_id") else None
+        return self.goal(self.obs_encoder(history), z_t, z_goal, task)
 
     def loss_inputs(self, tensordict: TensorDictBase) -> TensorDict:
         """What a backbone loss reads: ``"condition"``, the normalised ``"action_chunk"`` and

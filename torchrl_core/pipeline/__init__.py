@@ -42,6 +42,7 @@ from torchrl_core.pipeline.policy_training import (
     PolicyTrainingConfig,
     PolicyTrainingResult,
     load_policy,
+    random_task_goals,
     train_policy,
 )
 from torchrl_core.pipeline.results import (
@@ -96,6 +97,7 @@ __all__ = [
     "PolicyTrainingConfig",
     "PolicyTrainingResult",
     "load_policy",
+    "random_task_goals",
     "train_policy",
     # evaluation and protocols
     "EVAL_BACKENDS",

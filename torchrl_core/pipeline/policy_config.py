@@ -5,17 +5,30 @@ and its loss; it is saved with every checkpoint, so that loading never guesses.
 
 Goal methods (the ``--goal`` of ``torchrl-core train-policy``), paper Table 1 and Table 3:
 
-====================  ===================================  ========================================
-method                condition (paper eq. 6)              ``z_goal`` comes from
-====================  ===================================  ========================================
-``none``              ``[obs]`` (the backbone alone)       -
-``core``              ``[obs; z_t; z_goal]`` (CORE)        the task's goal prototype (Stage II)
-``text``              ``[obs; z_goal]`` ("+TEXT")          the task instruction's sentence embedding
-``no_z_t``            ``[obs; z_goal]`` ("w/o z_t")        the goal prototype
-``no_z_goal``         ``[obs; z_t]`` ("w/o z_goal")        -
-``random_goal``       ``[obs; z_t; z_goal]``               a random unit vector per episode
-``gated_delta``       ``[obs; z_t; z_goal; g(z_goal-z_t)]`` the goal prototype (the authors' release)
-====================  ===================================  ========================================
+======================  ===================================  ========================================
+method                  condition (paper eq. 6)              ``z_goal`` comes from
+======================  ===================================  ========================================
+``none``                ``[obs]`` (the backbone alone)       -
+``core``                ``[obs; z_t; z_goal]`` (CORE)        the task's goal prototype (Stage II)
+``text``                ``[obs; z_t; z_goal]`` ("+TEXT")     the task instruction's sentence embedding
+``text_only``           ``[obs; z_goal]``                    the instruction's embedding (no ``z_t``)
+``no_z_t``              ``[obs; z_goal]`` ("w/o z_t")        the goal prototype
+``no_z_goal``           ``[obs; z_t]`` ("w/o z_goal")        -
+``random_goal``         ``[obs; z_t; z_goal]``               a random unit vector per episode
+``random_task_goal``    ``[obs; z_t; z_goal]``               a fixed random unit vector per task
+``gated_delta``         ``[obs; z_t; z_goal; g(z_goal-z_t)]`` the goal prototype (the authors' release)
+======================  ===================================  ========================================
+
+``text`` is the paper's +TEXT: "the same policy backbones and conditioning interface as CORE, but
+replace z_goal with a frozen text embedding", so it reads ``z_t`` too and CORE - TEXT compares the
+prototype with the instruction alone. ``text_only`` is the +TEXT of this library's first studies
+(policy files of format version 1 that say ``text`` are read as ``text_only``).
+``random_task_goal`` is the identity control: a per-task constant with no outcome structure,
+where ``random_goal`` (a new vector each episode) removes the task's identity as well.
+
+With ``task_identity`` every method, the backbone alone included, also reads the one-hot of the
+task id: the setting of multi-task comparisons, where otherwise any per-task constant input
+(a prototype, a text embedding, a random vector) would also tell the policy which task it is in.
 """
 
 from __future__ import annotations
@@ -25,6 +38,7 @@ from typing import Any
 
 from torch import nn
 
+from torchrl_core.envs.tasks import ALL_TASKS
 from torchrl_core.modules import (
     UNET_PRESETS,
     ChunkObservationEncoder,
@@ -53,10 +67,12 @@ BACKBONE_NAMES = ("dp3", "mp1")
 GOAL_METHODS: dict[str, tuple[str, str | None]] = {
     "none": ("none", None),
     "core": ("core", "prototype"),
-    "text": ("no_z_t", "text"),
+    "text": ("core", "text"),
+    "text_only": ("no_z_t", "text"),
     "no_z_t": ("no_z_t", "prototype"),
     "no_z_goal": ("no_z_goal", None),
     "random_goal": ("core", "random"),
+    "random_task_goal": ("core", "random_task"),
     "gated_delta": ("gated_delta", "prototype"),
 }
 
@@ -109,9 +125,15 @@ class PolicyConfig:
             farthest-point-sampled cloud, or the env's cloud size at evaluation.
         action_dim: size of the action (4 in Meta-World).
         state_dim, agent_pos_dim: sizes of the low-dimensional observations.
-        goal_dim: size of ``z_t`` / ``z_goal`` (the outcome encoder's ``embed_dim``; 384 for text).
+        goal_dim: size of ``z_t`` (the outcome encoder's ``embed_dim``), and of ``z_goal`` except
+            for the text methods, whose ``z_goal`` is the 384-d sentence embedding
+            (:attr:`z_goal_dim`).
         num_inference_steps: DDIM steps (dp3) or MeanFlow steps (mp1).
         dispersive_weight: weight of MP1's dispersive regulariser (mp1 only; 0 disables it).
+        task_identity: append the one-hot of the task id (over the 50 Meta-World tasks, as
+            ``"task_id"`` indexes :data:`~torchrl_core.envs.ALL_TASKS`) to the condition, for
+            every goal method: multi-task comparisons that measure what the goal input adds
+            beyond the task's identity.
         cloud_normalization: map each axis of the point cloud to ``[-1, 1]`` with ranges fitted
             on the demos (as DP3's normaliser; stored in ``policy.pt``), instead of feeding
             world coordinates in metres to the PointNet.
@@ -133,10 +155,12 @@ class PolicyConfig:
         >>> PolicyConfig.from_dict(cfg.to_dict()) == cfg
         True
 
-        The +TEXT goal is a sentence embedding (384 numbers), and overrides change the sizes:
+        The +TEXT goal is a sentence embedding (384 numbers) beside ``z_t``, as CORE's interface;
+        ``text_only`` drops ``z_t``; overrides change the sizes:
 
-        >>> PolicyConfig(goal="text").goal_dim, PolicyConfig(goal="text").needs_z_t
-        (384, False)
+        >>> text = PolicyConfig(goal="text")
+        >>> text.z_goal_dim, text.goal_dim, text.needs_z_t, PolicyConfig(goal="text_only").needs_z_t
+        (384, 64, True, False)
         >>> PolicyConfig(overrides={"pc_out": 32}).sizes["pc_out"]
         32
 
@@ -165,6 +189,7 @@ class PolicyConfig:
     num_inference_steps: int | None = None
     dispersive_weight: float = 0.0
     cloud_normalization: bool = True
+    task_identity: bool = False
     overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -194,8 +219,6 @@ class PolicyConfig:
                 f"dispersive_weight must be >= 0 and is an mp1 option, got "
                 f"{self.dispersive_weight!r} with backbone {self.backbone!r}."
             )
-        if self.goal == "text":
-            self.goal_dim = _TEXT_DIM
         if self.num_inference_steps is None:
             self.num_inference_steps = 10 if self.backbone == "dp3" else 1
 
@@ -206,8 +229,19 @@ class PolicyConfig:
 
     @property
     def goal_source(self) -> str | None:
-        """Where ``z_goal`` comes from: ``"prototype"``, ``"text"``, ``"random"`` or ``None``."""
+        """Where ``z_goal`` comes from: ``"prototype"``, ``"text"``, ``"random"`` (per episode),
+        ``"random_task"`` (fixed per task) or ``None``."""
         return GOAL_METHODS[self.goal][1]
+
+    @property
+    def z_goal_dim(self) -> int:
+        """The size of ``z_goal``: 384 for the text methods (all-MiniLM-L6-v2), else ``goal_dim``."""
+        return _TEXT_DIM if self.goal_source == "text" else self.goal_dim
+
+    @property
+    def num_tasks(self) -> int:
+        """The size of the task one-hot in the condition (0 without :attr:`task_identity`)."""
+        return len(ALL_TASKS) if self.task_identity else 0
 
     @property
     def needs_z_t(self) -> bool:
@@ -237,8 +271,15 @@ class PolicyConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
-        """The config of :meth:`to_dict`'s dict; an unknown field is a ValueError."""
+    def from_dict(cls, data: dict[str, Any], *, format_version: int | None = None) -> PolicyConfig:
+        """The config of :meth:`to_dict`'s dict; an unknown field is a ValueError.
+
+        ``format_version=1`` reads a dict of a version-1 policy file, whose ``"text"`` was the
+        condition ``[obs; e_text]``: it becomes ``"text_only"`` (its ``goal_dim`` of 384 was the
+        text embedding's size, which ``text_only`` does not read).
+        """
+        if format_version == 1 and data.get("goal") == "text":
+            data = {**data, "goal": "text_only"}
         known = {f.name for f in fields(cls)}
         unknown = set(data) - known
         if unknown:
@@ -292,7 +333,13 @@ def build_policy(
         state_hidden=sizes["state_hidden"],
         num_points=cfg.num_points if pc else None,
     )
-    goal = GoalConditioning(obs_encoder.out_dim, cfg.goal_dim, variant=cfg.variant)
+    goal = GoalConditioning(
+        obs_encoder.out_dim,
+        cfg.goal_dim,
+        variant=cfg.variant,
+        z_goal_dim=cfg.z_goal_dim,
+        num_tasks=cfg.num_tasks,
+    )
     dp3 = cfg.backbone == "dp3"
     net = ConditionalUnet1D(
         cfg.action_dim,

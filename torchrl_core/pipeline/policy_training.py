@@ -77,11 +77,13 @@ __all__ = [
     "PolicyTrainingConfig",
     "PolicyTrainingResult",
     "load_policy",
+    "random_task_goals",
     "train_policy",
 ]
 
 POLICY_FORMAT = "torchrl_core.policy"
-POLICY_FORMAT_VERSION = 1
+#: 2: goal "text" is [obs; z_t; e_text] (version-1 files' "text" is read as "text_only")
+POLICY_FORMAT_VERSION = 2
 #: periodic evaluations during training use their own seeds, so the final (honest) evaluation on
 #: ``SEED_OFFSETS["eval"]`` never reuses the episodes that a best-checkpoint choice looked at.
 PERIODIC_EVAL_SEED = SEED_OFFSETS["eval"] + 500_000
@@ -457,7 +459,9 @@ def _goal_table(
         return {task_id(t): v for t, v in zip(tasks, vectors, strict=True)}
     if source == "random":
         # only the size matters: each episode draws its own random unit vector
-        return {task_id(t): torch.zeros(cfg.policy.goal_dim) for t in tasks}
+        return {task_id(t): torch.zeros(cfg.policy.z_goal_dim) for t in tasks}
+    if source == "random_task":
+        return random_task_goals(tasks, cfg.policy.z_goal_dim, seed=cfg.seed)
     from torchrl_core.prototypes import GoalPrototypeBank
 
     bank = GoalPrototypeBank.load(cfg.prototypes, encoder=encoder)
@@ -468,6 +472,28 @@ def _goal_table(
             f"(it has {list(bank.tasks)}): run `torchrl-core build-prototypes` for them."
         )
     return {task_id(t): bank[t] for t in tasks}
+
+
+def random_task_goals(tasks: Sequence[str], dim: int, *, seed: int = 0) -> dict[int, torch.Tensor]:
+    """A fixed random unit vector per task, the goal of ``random_task_goal``.
+
+    The identity control: each task gets a constant that tells it apart from the others and
+    holds no outcome structure. Each vector depends on ``(seed, task)`` only, not on which
+    other tasks are trained, so a task keeps its vector across single- and multi-task runs.
+
+    Examples:
+        >>> a = random_task_goals(["reach-v3", "push-v3"], 8, seed=0)
+        >>> b = random_task_goals(["push-v3"], 8, seed=0)
+        >>> torch.equal(a[task_id("push-v3")], b[task_id("push-v3")])
+        True
+        >>> round(float(a[task_id("reach-v3")].norm()), 4)
+        1.0
+    """
+    out = {}
+    for t in tasks:
+        g = torch.Generator().manual_seed(1_000_003 * int(seed) + task_id(t))
+        out[task_id(t)] = torch.nn.functional.normalize(torch.randn(dim, generator=g), dim=0)
+    return out
 
 
 def _goal_transform(
@@ -594,12 +620,13 @@ def load_policy(path: str | Path, map_location: Any = "cpu") -> PolicyBundle:
     )
     if not isinstance(state, dict) or state.get("format") != POLICY_FORMAT:
         raise ValueError(f"{path} is not a torchrl_core policy file (format {POLICY_FORMAT!r}).")
-    if state.get("format_version") != POLICY_FORMAT_VERSION:
+    version = state.get("format_version")
+    if version not in (1, POLICY_FORMAT_VERSION):
         raise ValueError(
-            f"{path} has policy format version {state.get('format_version')}; this torchrl_core "
-            f"reads version {POLICY_FORMAT_VERSION}. {fix}"
+            f"{path} has policy format version {version}; this torchrl_core reads versions 1 "
+            f"to {POLICY_FORMAT_VERSION}. {fix}"
         )
-    cfg = PolicyConfig.from_dict(state["policy_config"])
+    cfg = PolicyConfig.from_dict(state["policy_config"], format_version=version)
     # where map_location put the tensors (a str, a device, a dict or a function)
     device = next(iter(state["state_dict"].values())).device
     policy, _ = build_policy(cfg)
@@ -730,7 +757,7 @@ def _train_policy(
     encoder_obs_key = enc_cfg.obs_key if enc_cfg is not None else None
     if encoder is not None:
         encoder.to(device)  # z_t is cached on the device (OutcomeEmbeddingTransform follows it)
-    if encoder is not None and pcfg.goal_source != "text" and enc_cfg.embed_dim != pcfg.goal_dim:
+    if encoder is not None and enc_cfg.embed_dim != pcfg.goal_dim:
         raise ValueError(
             f"the encoder's embed_dim is {enc_cfg.embed_dim} but the policy's goal_dim is "
             f"{pcfg.goal_dim}: set policy goal_dim={enc_cfg.embed_dim}."

@@ -532,8 +532,9 @@ def paired_difference(
 
 
 def default_comparisons(methods: Sequence[str]) -> list[tuple[str, str]]:
-    """The pairs a report compares: ``(x, x+core)`` and ``(x+text, x+core)`` for each
-    backbone ``x``, then each other variant of ``x`` (an ablation row) against ``x+core``.
+    """The pairs a report compares: ``(x, x+core)``, ``(x+text, x+core)`` and
+    ``(x+text_only, x+core)`` for each backbone ``x``, then each other variant of ``x`` (an
+    ablation row) against ``x+core``.
 
     Examples:
         >>> default_comparisons(["dp3", "dp3+text", "dp3+core", "mp1+core", "mp1+no_z_goal"])
@@ -542,12 +543,9 @@ def default_comparisons(methods: Sequence[str]) -> list[tuple[str, str]]:
     pairs = []
     for core in [m for m in methods if m.endswith("+core")]:
         base = core[: -len("+core")]
-        pairs += [(ref, core) for ref in (base, f"{base}+text") if ref in methods]
-        pairs += [
-            (core, m)
-            for m in methods
-            if m.startswith(f"{base}+") and m not in (core, f"{base}+text")
-        ]
+        refs = (base, f"{base}+text", f"{base}+text_only")
+        pairs += [(ref, core) for ref in refs if ref in methods]
+        pairs += [(core, m) for m in methods if m.startswith(f"{base}+") and m not in (core, *refs)]
     return pairs
 
 

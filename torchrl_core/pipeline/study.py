@@ -677,7 +677,7 @@ class _Runner:
         policy_kw.setdefault("num_points", 512)
         policy_kw.setdefault("state_dim", self.state_dim(cell.setting))
         pcfg = PolicyConfig(backbone=backbone, goal=goal, **policy_kw)
-        if encoder is not None and goal != "text":
+        if encoder is not None:
             pcfg.goal_dim = load_outcome_encoder(encoder)[1].embed_dim
         train_cfg = PolicyTrainingConfig(
             data=[str(demos)],
