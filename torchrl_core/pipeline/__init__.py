@@ -71,6 +71,15 @@ from torchrl_core.pipeline.study import (
     parse_method,
     run_study,
 )
+from torchrl_core.pipeline.study_statistics import (
+    comparison_table,
+    interquartile_mean,
+    paired_comparison,
+    power_estimate,
+    probability_of_improvement,
+    score_matrix,
+    stratified_bootstrap_interval,
+)
 
 __all__ = [
     # Stage I
@@ -98,6 +107,13 @@ __all__ = [
     "PolicyTrainingResult",
     "load_policy",
     "random_task_goals",
+    "comparison_table",
+    "interquartile_mean",
+    "paired_comparison",
+    "power_estimate",
+    "probability_of_improvement",
+    "score_matrix",
+    "stratified_bootstrap_interval",
     "train_policy",
     # evaluation and protocols
     "EVAL_BACKENDS",

@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from torchrl_core.envs.tasks import ALL_TASKS, TASK_GROUPS, resolve_task_name, task_group
+from torchrl_core.pipeline.study_statistics import comparison_table
 
 __all__ = [
     "DIFFICULTY_GROUPS",
@@ -1188,6 +1189,27 @@ def write_report(
             "number of tasks.\n",
             _differences_table(summary, pairs) + "\n",
         ]
+        if len(seeds) > 1:
+            parts += [
+                "## Paired over task x seed (stratified bootstrap)\n",
+                "Each (task, seed) of the second method against the same (task, seed) of the "
+                "first: the mean difference, the interquartile mean (IQM: the mean of the "
+                "middle 50 % of the task x seed scores) of each and their difference, and the "
+                "probability that a seed of the second beats a seed of the first on a task "
+                "(ties one half), averaged over tasks (0.50: no difference). Intervals: "
+                "stratified bootstrap, seeds resampled within each task with the same draws "
+                "for both methods, 2000 replicates (Agarwal et al. 2021). Tasks are fixed: the "
+                "intervals cover seed-to-seed and episode variation on these tasks, not "
+                "other tasks."
+                + (
+                    f" With {len(seeds)} seeds a bootstrap sees only the seeds drawn and its "
+                    "intervals are too narrow; read them as a lower bound on the uncertainty."
+                    if len(seeds) < 5
+                    else ""
+                )
+                + "\n",
+                comparison_table(cell_list, pairs, level=level) + "\n",
+            ]
     parts += [
         "## Training curves\n",
         f"![training curves]({plot_path.name})\n",
