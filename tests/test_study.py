@@ -119,6 +119,10 @@ def test_shipped_configs_load_and_expand():
     assert sizes["quickstart"] == 3  # one multi-task policy per method
     assert sizes["cpu"] == 6 * 3  # 6 methods x 3 seeds, multi-task
     assert sizes["point_cloud_hard"] == 2 * 6  # 2 methods x 6 tasks, one policy per task
+    # 8 methods x 11 tasks x 3 seeds, and CORE from a random encoder on both backbones
+    assert sizes["headline_state"] == 8 * 11 * 3 + 2 * 11 * 3
+    assert sizes["paper"] == 6 * 50 * 3  # one policy per task, as the paper
+    assert not load_study_config("headline_state").task_identity
     cfg = load_study_config("ablation_losses")
     methods = [c.report_method(len(cfg.settings)) for c in study_cells(cfg)]
     assert "mp1+core [w/o L_ttg]" in methods and "mp1+random_goal" in methods
@@ -307,3 +311,55 @@ def test_cli_study(tmp_path, capsys):
     assert "mp1" in text and "report" in text and "cells 1/1" in text
     assert cli_main(["study", "--config", "nope", "--out", str(out)]) == 2
     assert "no study config" in capsys.readouterr().err
+
+
+def test_task_identity_reaches_every_method_of_a_multi_task_study_only(tmp_path):
+    import torch
+    from tensordict import TensorDict
+
+    from torchrl_core.envs import ALL_TASKS, task_id
+    from torchrl_core.pipeline import build_policy
+
+    methods = ["mp1", "mp1+text", "mp1+core", "mp1+random_task_goal", "dp3+no_z_goal"]
+    base = TINY | {"tasks": ["reach", "push"], "methods": methods}
+    multi = _Runner(StudyConfig(**base, multi_task=True), tmp_path, progress=False)
+    single = _Runner(StudyConfig(**base), tmp_path, progress=False)
+    assert multi.cfg.task_identity and not single.cfg.task_identity
+    for runner, expected in ((multi, True), (single, False)):
+        for cell in study_cells(runner.cfg):
+            cfg = runner.policy_config(cell)
+            policy, _ = build_policy(cfg)
+            batch = TensorDict(
+                {
+                    ("observation", "state"): torch.randn(2, cfg.n_obs_steps, cfg.state_dim),
+                    ("observation", "z_t"): torch.randn(2, cfg.n_obs_steps, cfg.goal_dim),
+                    "z_goal": torch.randn(2, cfg.z_goal_dim),
+                    "task_id": torch.tensor([task_id("reach"), task_id("push")]),
+                },
+                batch_size=[2],
+            )
+            cond = policy.condition(batch)
+            tail = cond[:, -len(ALL_TASKS) :]
+            one_hot = torch.nn.functional.one_hot(batch["task_id"], len(ALL_TASKS)).float()
+            assert torch.equal(tail, one_hot) is expected, (cell.method, expected)
+    # the identity is part of a cell's identity (fingerprint), absent when off
+    cell = study_cells(multi.cfg)[0]
+    assert multi.cell_settings(cell)["task_identity"] is True
+    off = _Runner(StudyConfig(**base, multi_task=True, task_identity=False), tmp_path, False)
+    assert "task_identity" not in off.cell_settings(study_cells(off.cfg)[0])
+
+
+def test_study_design_errors_before_any_cell_runs():
+    with pytest.raises(ValueError, match="task_identity is a multi-task setting"):
+        StudyConfig(**TINY, task_identity=True)
+    mixed = [{"name": "default"}, {"name": "mt", "stage3": {"policy": {"task_identity": True}}}]
+    with pytest.raises(ValueError, match="setting 'mt' sets task_identity"):
+        StudyConfig(**TINY, settings=mixed)
+    with pytest.raises(ValueError, match="paired_statistics needs >= 2 seeds"):
+        StudyConfig(**TINY, paired_statistics=True)
+    assert StudyConfig(**(TINY | {"seeds": [0, 1]}), paired_statistics=True).paired_statistics
+    stage3 = TINY["stage3"] | {"policy": {"state_dim": 18}}
+    with pytest.raises(ValueError, match="derives it from demos.goal_visible"):
+        StudyConfig(**(TINY | {"stage3": stage3}))
+    with pytest.raises(ValueError, match="crop is a point-cloud setting"):
+        StudyConfig(**(TINY | {"demos": TINY["demos"] | {"crop": "workspace"}}))

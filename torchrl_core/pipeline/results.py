@@ -1173,6 +1173,15 @@ def write_report(
             "protocol beyond mean and std over three seeds; its baselines DP3 and MP1 use the "
             "top-5 protocol, so its numbers are shown beside both protocols' tables.\n"
         )
+    n_evals = sorted({len(c.evaluations) for c in cell_list if c.evaluations})
+    if n_evals and n_evals[0] <= k:
+        # the paper's protocol selects the best 5 of 15 evaluations; with <= k it is a plain mean
+        count = str(n_evals[0]) if len(n_evals) == 1 else f"{n_evals[0]} to {n_evals[-1]}"
+        parts.append(
+            f"**The DP3/MP1 column is not the paper's protocol here**: cells have {count} "
+            f"periodic evaluations, so where there are at most {k} 'top-{k}' is the mean of all "
+            f"of them (early checkpoints included), not the best {k} of 15 as in DP3 and MP1.\n"
+        )
     parts += [
         f"## DP3/MP1 protocol (top-{k} evaluations)\n",
         markdown_tables(summary, "dp3", paper_reference=paper_reference),

@@ -74,6 +74,7 @@ SHIPPED_STUDIES = (
     "ablation_source",
     "ablation_source_point_cloud",
     "point_cloud_hard",
+    "headline_state",
 )
 
 _DEMO_DEFAULTS: dict[str, Any] = {
@@ -205,6 +206,13 @@ class StudyConfig:
             depend on it, so, like ``final_backend``, it is not part of a study's identity
             (:mod:`~torchrl_core.data.generation`).
         multi_task: one policy over all tasks per (method, seed) instead of one per task.
+        task_identity: whether every policy, the backbone alone included, reads the one-hot of
+            its task (:attr:`~torchrl_core.pipeline.PolicyConfig.task_identity`). Defaults to
+            ``multi_task``: in a multi-task study it is what keeps a goal method from winning
+            only by telling the tasks apart. ``false`` in a multi-task study reproduces the
+            studies measured before it (``cpu``, the ablations); single-task studies need none.
+        paired_statistics: the study reports paired intervals over task x seed (and is sized
+            for them): it must have at least 2 seeds.
         settings: the ablation rows (default: one ``default`` setting).
         paper_reference: the paper's reported numbers ``{method: {group_or_task: percent}}``.
         device: where Stage I and Stage III train and the policies are evaluated (``"cpu"``,
@@ -246,6 +254,8 @@ class StudyConfig:
     final_workers: int | None = None
     demo_backend: str = "processes"
     multi_task: bool = False
+    task_identity: bool | None = None
+    paired_statistics: bool = False
     settings: list[StudySetting] = field(default_factory=lambda: [StudySetting()])
     paper_reference: dict[str, dict[str, float]] | None = None
     device: str = "cpu"
@@ -298,12 +308,55 @@ class StudyConfig:
                 )
             if "goal_visible" in demos and not isinstance(demos["goal_visible"], bool):
                 raise ValueError(f"{where}: goal_visible must be true or false.")
+            if "crop" in demos and self.obs != "point_cloud":
+                raise ValueError(
+                    f"{where}: crop is a point-cloud setting, and this study's obs is "
+                    f"{self.obs!r} (goal_visible is what a state study sets: the goal position "
+                    "in state)."
+                )
+        self._check_design()
         if self.obs == "point_cloud" and "crop" not in self.demos:
             # no silent default: the crop changed with the point-cloud gate (2026-12-18)
             raise ValueError(
                 "a point-cloud study must name its crop box in demos.crop: 'workspace' (objects "
                 "and gripper; the library's default since the point-cloud gate) or 'table' (the "
                 "whole table and the robot's base, the crop of the studies measured before it)."
+            )
+
+    def _check_design(self) -> None:
+        """Refuses, before any cell runs, a design whose comparisons would not mean what they
+        say (issue 20): mixed single- and multi-task cells, identity in a single-task study,
+        a goal setting the observation cannot carry, paired intervals from one seed."""
+        if self.task_identity is None:
+            self.task_identity = self.multi_task
+        if self.task_identity and not self.multi_task:
+            raise ValueError(
+                "task_identity is a multi-task setting: a single-task policy sees one task "
+                "(set multi_task: true, or drop task_identity)."
+            )
+        for s in self.settings:
+            policy = dict(s.stage3.get("policy", {}))
+            for key in ("task_identity", "multi_task"):
+                if key in policy or key in s.stage3:
+                    raise ValueError(
+                        f"setting {s.name!r} sets {key}: single- vs multi-task cells and the "
+                        "task identity are the study's, the same for all its cells, so that "
+                        "its rows compare like with like."
+                    )
+        for where, stage3 in [("stage3", self.stage3)] + [
+            (f"setting {s.name!r} stage3", s.stage3) for s in self.settings
+        ]:
+            state_dim = stage3.get("policy", {}).get("state_dim")
+            if state_dim is not None:
+                raise ValueError(
+                    f"{where} sets policy.state_dim={state_dim}: the study derives it from "
+                    "demos.goal_visible (18, or 21 with the goal position), so that the goal "
+                    "setting and the observation agree."
+                )
+        if self.paired_statistics and len(self.seeds) < 2:
+            raise ValueError(
+                f"paired_statistics needs >= 2 seeds (the seed-to-seed variance is what its "
+                f"intervals and power estimate read), got seeds {self.seeds}."
             )
 
     def to_dict(self) -> dict[str, Any]:
@@ -600,6 +653,8 @@ class _Runner:
             "stage3": s3,
             "final": [self.cfg.final_episodes, self.cfg.final_envs],
         }
+        if self.cfg.task_identity:  # absent when off: the fingerprints of earlier studies hold
+            settings["task_identity"] = True
         if needs.needs_z_t or needs.goal_source == "prototype":
             settings["stage1"] = self.stage1_settings(cell.setting, cell.seed)
         if needs.goal_source == "prototype":
@@ -656,6 +711,19 @@ class _Runner:
                 prototypes, timings["stage2"] = self.prototypes(cell.setting, encoder, demos)
         return demos, encoder, prototypes, timings
 
+    def policy_config(self, cell: StudyCell) -> PolicyConfig:
+        """The cell's policy architecture (``goal_dim`` is set from the encoder when it runs):
+        the study's observation, the goal setting's state size, and the task one-hot for every
+        method of a study with ``task_identity``."""
+        backbone, goal = parse_method(cell.method)
+        s3 = {**self.cfg.stage3, **cell.setting.stage3}
+        policy_kw = {"obs": self.cfg.obs, **s3.get("policy", {})}
+        # 512 points: what passed the point-cloud gate (docs/results/point_cloud_gate)
+        policy_kw.setdefault("num_points", 512)
+        policy_kw.setdefault("state_dim", self.state_dim(cell.setting))
+        policy_kw["task_identity"] = bool(self.cfg.task_identity)
+        return PolicyConfig(backbone=backbone, goal=goal, **policy_kw)
+
     def run_cell(self, cell: StudyCell) -> list[CellResult]:
         from torchrl_core.modules import load_outcome_encoder
         from torchrl_core.pipeline.policy_training import (
@@ -669,14 +737,10 @@ class _Runner:
         fingerprint = self.cell_fingerprint(cell)
         if result_file.is_file():
             return self._finished_cell(cell, result_file, fingerprint)
-        backbone, goal = parse_method(cell.method)
         demos, encoder, prototypes, timings = self.shared_artefacts(cell)
         s3 = {**self.cfg.stage3, **cell.setting.stage3}
-        policy_kw = {"obs": self.cfg.obs, **s3.pop("policy", {})}
-        # 512 points: what passed the point-cloud gate (docs/results/point_cloud_gate)
-        policy_kw.setdefault("num_points", 512)
-        policy_kw.setdefault("state_dim", self.state_dim(cell.setting))
-        pcfg = PolicyConfig(backbone=backbone, goal=goal, **policy_kw)
+        s3.pop("policy", None)
+        pcfg = self.policy_config(cell)
         if encoder is not None:
             pcfg.goal_dim = load_outcome_encoder(encoder)[1].embed_dim
         train_cfg = PolicyTrainingConfig(
