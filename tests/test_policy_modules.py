@@ -230,7 +230,11 @@ def test_goal_text_dim_and_errors() -> None:
         core(torch.randn(2, 11), torch.randn(2, 8), torch.randn(2, 8))
     with pytest.raises(ValueError, match="no_z_goal.*needs z_t"):
         GoalConditioning(10, 8, variant="no_z_goal")(torch.randn(2, 10), None, torch.randn(2, 8))
-    assert GoalConditioning(10, 8, variant="no_z_t").needs == {"z_t": False, "z_goal": True}
+    assert GoalConditioning(10, 8, variant="no_z_t").needs == {
+        "z_t": False,
+        "z_goal": True,
+        "task_id": False,
+    }
 
 
 # ---------------------------------------------------------------- normalisation

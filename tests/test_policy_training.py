@@ -370,3 +370,20 @@ def test_non_finite_loss_stops_training_before_the_update(stage12, tmp_path, mon
     cfg = _cfg(stage12, tmp_path / "run", goal="none", eval_every=0)
     with pytest.raises(FloatingPointError, match=r"step 1 .*\('observation', 'state'\)"):
         train_policy(cfg, progress=False)
+
+
+def test_multi_task_identity_and_random_task_goal_train_and_evaluate(stage12, tmp_path):
+    # every method of a multi-task comparison reads the task one-hot, in training and in the env
+    from torchrl_core.envs import task_id
+    from torchrl_core.pipeline import random_task_goals
+
+    cfg = _cfg(stage12, tmp_path / "run", goal="random_task_goal", eval_every=0, epochs=1)
+    cfg.policy.task_identity = True
+    result = train_policy(cfg, progress=False)
+    bundle = load_policy(result.policy_path)
+    assert bundle.config.task_identity and "task_id" in bundle.policy.in_keys
+    expected = random_task_goals(bundle.tasks, bundle.config.z_goal_dim, seed=cfg.seed)
+    for t in bundle.tasks:
+        assert torch.equal(bundle.goal_table[task_id(t)], expected[task_id(t)])
+    res = bundle.evaluate("reach", 2, num_envs=2, max_steps=10)
+    assert res.episodes == 2

@@ -116,7 +116,7 @@ def test_demo_count_sweep_section(tmp_path):
 
 def test_shipped_configs_load_and_expand():
     sizes = {name: len(study_cells(load_study_config(name))) for name in SHIPPED_STUDIES}
-    assert sizes["quickstart"] == 3  # one multi-task policy per method
+    assert sizes["quickstart"] == 3 * 3  # one policy per task and method
     assert sizes["cpu"] == 6 * 3  # 6 methods x 3 seeds, multi-task
     assert sizes["point_cloud_hard"] == 2 * 6  # 2 methods x 6 tasks, one policy per task
     # 8 methods x 11 tasks x 3 seeds, and CORE from a random encoder on both backbones

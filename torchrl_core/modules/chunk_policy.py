@@ -98,8 +98,9 @@ class GoalConditionedChunkPolicy(TensorDictModuleBase):
         if value is None:
             raise KeyError(
                 f"GoalConditionedChunkPolicy (goal variant {self.goal.variant!r}) needs {key!r}; "
-                f"the tensordict has {sorted(map(str, tensordict.keys(True, True)))}. Add the CORE "
-                "transforms (OutcomeEmbeddingTransform, GoalPrototypeTransform) or change the variant."
+                f"the tensordict has {sorted(map(str, tensordict.keys(True, True)))}. z_t comes "
+                "from OutcomeEmbeddingTransform, z_goal from GoalPrototypeTransform, task_id from "
+                "the Meta-World env or the demos; add what is missing or change the variant."
             )
         return value
 
