@@ -275,9 +275,8 @@ def power_estimate(
     Returns:
         ``{"sigma_train", "sigma_episode", "tasks", "delta", "alpha", "power",
         "seeds_needed": {episodes: S}, "resolvable_delta": {episodes: {S: delta}}}``;
-        ``sigma_*`` are root-mean-square over tasks, in rate units. ``seeds_needed`` is
-        ``None`` where even many seeds would not do (cannot happen here: more seeds always
-        help) and at least 2.
+        ``sigma_*`` are root-mean-square over tasks, in rate units; ``seeds_needed`` is at
+        least 2 (one seed has no seed-to-seed variance to estimate).
 
     Examples:
         Two seeds on two tasks; the seeds differ by 0.2 on each task's difference (variance
