@@ -132,3 +132,17 @@ def test_power_estimate_by_hand():
     assert est["resolvable_delta"][100][10] == pytest.approx(z * np.sqrt(v100 / 10), rel=1e-4)
     with pytest.raises(ValueError, match=">= 2 seeds"):
         power_estimate(a[:1], b[:1], episodes=100)
+
+
+def test_select_band_tasks_by_hand():
+    from torchrl_core.pipeline import select_band_tasks
+
+    rates = {"t1": 0.05, "t2": 0.10, "t3": 0.50, "t4": 0.80, "t5": 0.81, "t6": 0.97, "t7": 0.3}
+    # the band is inclusive: 0.10 and 0.80 are in, 0.81 is out
+    assert select_band_tasks(rates, min_tasks=4) == ["t2", "t3", "t4", "t7"]
+    # too few in the band: the 5 closest to 0.45 (0.50, 0.30, 0.10 / 0.80 at 0.35, 0.81 at 0.36)
+    assert select_band_tasks(rates, min_tasks=5) == ["t2", "t3", "t4", "t5", "t7"]
+    with pytest.raises(ValueError, match="fewer than min_tasks"):
+        select_band_tasks({"a": 0.5}, min_tasks=2)
+    with pytest.raises(ValueError, match="low < high"):
+        select_band_tasks(rates, low=0.9, high=0.1)

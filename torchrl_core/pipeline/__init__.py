@@ -78,6 +78,7 @@ from torchrl_core.pipeline.study_statistics import (
     power_estimate,
     probability_of_improvement,
     score_matrix,
+    select_band_tasks,
     stratified_bootstrap_interval,
 )
 
@@ -113,6 +114,7 @@ __all__ = [
     "power_estimate",
     "probability_of_improvement",
     "score_matrix",
+    "select_band_tasks",
     "stratified_bootstrap_interval",
     "train_policy",
     # evaluation and protocols

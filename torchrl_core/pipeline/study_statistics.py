@@ -57,6 +57,7 @@ __all__ = [
     "power_estimate",
     "probability_of_improvement",
     "score_matrix",
+    "select_band_tasks",
     "stratified_bootstrap_interval",
 ]
 
@@ -379,3 +380,38 @@ def comparison_table(
     if skipped:
         out += "\n\nNot compared: " + "; ".join(skipped) + "."
     return out
+
+
+def select_band_tasks(
+    rates: Mapping[str, float],
+    *,
+    low: float = 0.1,
+    high: float = 0.8,
+    min_tasks: int = 6,
+    centre: float = 0.45,
+) -> list[str]:
+    """The tasks on which a comparison can show a difference, chosen from the backbone's rates
+    before any other arm runs: those within ``[low, high]`` (at 0 % or 100 % nothing can
+    differ); if fewer than ``min_tasks`` qualify, the ``min_tasks`` closest to ``centre``.
+
+    Returns:
+        the chosen task names, in the order of ``rates``.
+
+    Examples:
+        >>> rates = {"a": 0.0, "b": 0.35, "c": 0.85, "d": 0.6, "e": 1.0}
+        >>> select_band_tasks(rates, min_tasks=2)
+        ['b', 'd']
+        >>> select_band_tasks(rates, min_tasks=3)  # only 2 in the band: the 3 closest to 0.45
+        ['b', 'c', 'd']
+    """
+    if not 0 <= low < high <= 1 or min_tasks < 1:
+        raise ValueError(
+            f"need 0 <= low < high <= 1 and min_tasks >= 1, got {low}, {high}, {min_tasks}."
+        )
+    if len(rates) < min_tasks:
+        raise ValueError(f"{len(rates)} task rate(s) given, fewer than min_tasks={min_tasks}.")
+    band = [t for t, r in rates.items() if low <= r <= high]
+    if len(band) >= min_tasks:
+        return band
+    closest = sorted(rates, key=lambda t: (abs(rates[t] - centre), t))[:min_tasks]
+    return [t for t in rates if t in closest]
