@@ -236,11 +236,8 @@ def main() -> None:
             flush=True,
         )
     print("\nTime split of one step (ms):")
-    for cell in (
-        cells[0],
-        cells[2] if len(cells) > 2 else cells[-1],
-        cells[min(3, len(cells) - 1)],
-    ):
+    # the first cell, and the gate setting before and after the kernels when listed
+    for cell in dict.fromkeys(cells[min(i, len(cells) - 1)] for i in (0, 2, 3)):
         parts = profile(cell, args.steps, args.backbone)
         total = sum(parts.values())
         print(
