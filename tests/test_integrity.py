@@ -519,13 +519,14 @@ def test_study_results_that_were_edited_are_refused(tmp_path, monkeypatch):
 
 def test_other_format_versions_are_refused(artefacts, tmp_path):
     # torch files re-written with a valid checksum but another version
-    for kind, load, match in (
-        ("encoder", load_outcome_encoder, "format_version 2.*train-encoder"),
-        ("prototypes", GoalPrototypeBank.load, "format_version 2.*build-prototypes"),
-        ("policy", load_policy, "format version 2.*train-policy"),
+    for kind, load, version, match in (
+        ("encoder", load_outcome_encoder, 2, "format_version 2.*train-encoder"),
+        ("prototypes", GoalPrototypeBank.load, 2, "format_version 2.*build-prototypes"),
+        # policy files are at version 2 (goal "text" with z_t); version 1 is still read
+        ("policy", load_policy, 3, "format version 3.*train-policy"),
     ):
         payload = torch.load(artefacts[kind], weights_only=False)
-        future = atomic_torch_save({**payload, "format_version": 2}, tmp_path / f"{kind}.pt")
+        future = atomic_torch_save({**payload, "format_version": version}, tmp_path / f"{kind}.pt")
         assert verify_torch_file(future)
         with pytest.raises(ValueError, match=match):
             load(future)
