@@ -608,7 +608,10 @@ def test_checksum_is_invisible_to_plain_torch_load(artefacts):
         "fingerprint",
         "extra",
     }
-    assert torch.load(artefacts["policy"], weights_only=False, mmap=True)["format_version"] == 1
+    from torchrl_core.pipeline.policy_training import POLICY_FORMAT_VERSION
+
+    policy = torch.load(artefacts["policy"], weights_only=False, mmap=True)
+    assert policy["format_version"] == POLICY_FORMAT_VERSION
 
 
 def test_scans_skip_hidden_folders(tmp_path):

@@ -62,9 +62,9 @@ def policy_env_obs_modes(cfg: PolicyConfig, encoder_obs_key: str | None = None) 
         >>> policy_env_obs_modes(PolicyConfig(obs="state", goal="core"), "point_cloud")
         ('state', 'point_cloud')
 
-        The +TEXT goal does not read ``z_t``: no encoder observation then:
+        ``text_only`` (the instruction without ``z_t``) reads no encoder observation:
 
-        >>> policy_env_obs_modes(PolicyConfig(obs="state", goal="text"), "point_cloud")
+        >>> policy_env_obs_modes(PolicyConfig(obs="state", goal="text_only"), "point_cloud")
         ('state',)
     """
     modes = list(cfg.obs_keys)
