@@ -45,6 +45,8 @@ SETTINGS: dict[str, dict] = {
     "horizon_16": {"horizon": 16, "n_action_steps": 8},
     "goal_hidden": {"goal_marker": False},
     "lr_1e-4": {"lr": 1e-4},
+    # two changes at once: does 128 points only hurt inside the wider table crop?
+    "table_crop_points_128": {"crop": "table", "num_points": 128},
     # the library's defaults before the gate, for reference (not a one-change row)
     "before": {
         "crop": "table",
