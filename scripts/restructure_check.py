@@ -21,6 +21,7 @@ import argparse
 import hashlib
 import json
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -76,7 +77,9 @@ def _model_digests(out: Path) -> dict[str, str]:
     for path in sorted(out.rglob("*.pt")):
         if "checkpoint" in path.name:  # resume state: same content as the final files
             continue
-        rel = str(path.relative_to(out))
+        # shared artefacts live in folders named by a hash of settings that include absolute
+        # paths (the encoder a bank was built with): name them by their place, not that hash
+        rel = re.sub(r"\b[0-9a-f]{10}\b", "#", str(path.relative_to(out)))
         _tensor_digest(torch.load(path, map_location="cpu", weights_only=False), rel, digests)
     return digests
 
