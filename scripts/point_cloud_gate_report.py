@@ -9,8 +9,8 @@ import json
 from collections import defaultdict
 from pathlib import Path
 
-from torchrl_core.envs.tasks import task_group
 from torchrl_core.pipeline.results import wilson_interval
+from torchrl_core.tasks import task_group
 
 HERE = Path(__file__).resolve().parents[1] / "docs" / "results" / "point_cloud_gate"
 GATE = {"easy": 85.0, "medium": 60.0}  # per Easy task; Medium on average

@@ -2,6 +2,4 @@
 
 from __future__ import annotations
 
-import torchrl_core._gl  # noqa: F401  (must run before mujoco is imported)
-
 __version__ = "0.1.0"

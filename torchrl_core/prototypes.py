@@ -43,9 +43,9 @@ from torchrl_core._validation import (
 )
 from torchrl_core.data.dataset import DemoDataset, find_demo_datasets, read_metadata
 from torchrl_core.data.terminal_sampler import DEFAULT_TERMINAL_WINDOW, build_outcome_frames
-from torchrl_core.envs.tasks import resolve_task_name, task_id
 from torchrl_core.modules.outcome import encoder_fingerprint
 from torchrl_core.pipeline.outcome_diagnostics import embed_frames
+from torchrl_core.tasks import resolve_task_name, task_id
 
 __all__ = [
     "PROTOTYPE_FORMAT",

@@ -17,7 +17,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from torchrl_core.envs.tasks import resolve_task_name
+from torchrl_core.tasks import resolve_task_name
 
 __all__ = ["DEMONSTRATORS", "DemonstratorConfig", "ScriptedDemonstrator"]
 

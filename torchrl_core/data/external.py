@@ -35,7 +35,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from torchrl_core.data.dataset import _episode_bounds, write_demo_dataset
-from torchrl_core.envs.tasks import resolve_task_name, task_id
+from torchrl_core.tasks import resolve_task_name, task_id
 
 __all__ = ["LEROBOT_VERSIONS", "load_lerobot_episodes", "write_action_free_dataset"]
 

@@ -56,7 +56,7 @@ from torchrl_core.envs.metaworld import (
     make_metaworld_env,
 )
 from torchrl_core.envs.point_cloud import DEFAULT_CROP_BOX, FPS_BACKENDS, check_crop_box
-from torchrl_core.envs.tasks import resolve_task_name, task_id
+from torchrl_core.tasks import resolve_task_name, task_id
 
 __all__ = [
     "GENERATION_BACKENDS",

@@ -1,7 +1,9 @@
-"""Environment factories: Meta-World v3 with point clouds, dm_control, task metadata."""
+"""Environment factories: Meta-World v3 with point clouds and dm_control (the task table is
+:mod:`torchrl_core.tasks`, re-exported here)."""
 
 from __future__ import annotations
 
+import torchrl_core.envs._gl  # noqa: F401  (must run before mujoco is imported)
 from torchrl_core.envs.dm_control import DMC_OBS_MODES, make_dmcontrol_env
 from torchrl_core.envs.metaworld import (
     MAX_EPISODE_STEPS,
@@ -19,7 +21,7 @@ from torchrl_core.envs.point_cloud import (
     farthest_point_sample,
     unproject_depth,
 )
-from torchrl_core.envs.tasks import (
+from torchrl_core.tasks import (  # the task table, re-exported beside the envs that run it
     ALL_TASKS,
     TASK_GROUPS,
     TASK_INSTRUCTIONS,

@@ -6,7 +6,7 @@ import importlib.util
 from collections.abc import Sequence
 from typing import Any
 
-import torchrl_core._gl  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+import torchrl_core.envs._gl  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 
 import numpy as np  # isort: skip
 import torch

@@ -27,7 +27,7 @@ from torchrl_core.envs.point_cloud import (
     DepthCamera,
     check_crop_box,
 )
-from torchrl_core.envs.tasks import resolve_task_name, task_id
+from torchrl_core.tasks import resolve_task_name, task_id
 
 __all__ = [
     "MAX_EPISODE_STEPS",

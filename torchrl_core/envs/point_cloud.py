@@ -12,7 +12,7 @@ import os
 from collections.abc import Sequence
 from typing import Literal
 
-from torchrl_core._gl import ensure_offscreen_gl  # (sets MUJOCO_GL before mujoco is imported)
+from torchrl_core.envs._gl import ensure_offscreen_gl  # (sets MUJOCO_GL before mujoco is imported)
 
 import mujoco  # isort: skip
 import numpy as np

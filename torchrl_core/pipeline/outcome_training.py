@@ -37,7 +37,6 @@ from torchrl_core.data.terminal_sampler import (
     TerminalContrastiveSampler,
     build_outcome_frames,
 )
-from torchrl_core.envs.tasks import resolve_task_name
 from torchrl_core.modules import (
     OutcomeEncoderConfig,
     encoder_preset,
@@ -64,6 +63,7 @@ from torchrl_core.pipeline.distributed import (
     shard_bounds,
 )
 from torchrl_core.pipeline.outcome_diagnostics import evaluate_outcome_encoder
+from torchrl_core.tasks import resolve_task_name
 
 __all__ = [
     "TRAINING_PRESETS",

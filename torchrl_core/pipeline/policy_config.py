@@ -38,7 +38,6 @@ from typing import Any
 
 from torch import nn
 
-from torchrl_core.envs.tasks import ALL_TASKS
 from torchrl_core.modules import (
     UNET_PRESETS,
     ChunkObservationEncoder,
@@ -50,6 +49,7 @@ from torchrl_core.modules import (
     ObsActionNormalizer,
 )
 from torchrl_core.objectives import DiffusionChunkLoss, MeanFlowLoss
+from torchrl_core.tasks import ALL_TASKS
 
 __all__ = [
     "BACKBONE_NAMES",

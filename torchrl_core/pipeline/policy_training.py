@@ -33,7 +33,6 @@ from torchrl_core._io import atomic_torch_save, atomic_write_text, load_torch_fi
 from torchrl_core.data import ChunkWindowBuffer, DemoDataset
 from torchrl_core.data.dataset import find_demo_datasets, read_metadata
 from torchrl_core.data.generation import SEED_OFFSETS
-from torchrl_core.envs.tasks import TASK_INSTRUCTIONS, resolve_task_name, task_id
 from torchrl_core.modules import (
     GoalConditionedChunkPolicy,
     ObsActionNormalizer,
@@ -68,6 +67,7 @@ from torchrl_core.pipeline.evaluation import (
 )
 from torchrl_core.pipeline.policy_config import PolicyConfig, build_policy, check_positive_int
 from torchrl_core.pipeline.policy_env import make_chunk_actor, make_policy_env
+from torchrl_core.tasks import TASK_INSTRUCTIONS, resolve_task_name, task_id
 from torchrl_core.transforms import GoalPrototypeTransform, OutcomeEmbeddingTransform
 
 __all__ = [

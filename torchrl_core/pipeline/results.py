@@ -36,8 +36,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from torchrl_core.envs.tasks import ALL_TASKS, TASK_GROUPS, resolve_task_name, task_group
 from torchrl_core.pipeline.study_statistics import comparison_table
+from torchrl_core.tasks import ALL_TASKS, TASK_GROUPS, resolve_task_name, task_group
 
 __all__ = [
     "DIFFICULTY_GROUPS",

@@ -46,11 +46,11 @@ from torchrl_core.data import (
     check_generation_backend,
     generate_task_datasets,
 )
-from torchrl_core.envs.tasks import TASK_GROUPS, resolve_task_name
 from torchrl_core.pipeline._device import check_device_name, resolve_device
 from torchrl_core.pipeline.evaluation import check_eval_backend
 from torchrl_core.pipeline.policy_config import BACKBONE_NAMES, GOAL_METHODS, PolicyConfig
 from torchrl_core.pipeline.results import CellResult, write_report
+from torchrl_core.tasks import TASK_GROUPS, resolve_task_name
 
 __all__ = [
     "SHIPPED_STUDIES",

@@ -45,7 +45,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from torchrl_core.envs.tasks import resolve_task_name
+from torchrl_core.tasks import resolve_task_name
 
 if TYPE_CHECKING:
     from torchrl_core.pipeline.results import CellResult

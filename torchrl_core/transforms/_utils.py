@@ -8,6 +8,8 @@ from typing import Any
 import torch
 from tensordict import NestedKey, TensorDictBase
 
+from torchrl_core.tasks import ALL_TASKS, task_id
+
 __all__: list[str] = []
 
 
@@ -68,7 +70,7 @@ def task_table(
     entries: Mapping[Any, torch.Tensor] | Mapping[Any, str], owner: str
 ) -> tuple[list[int], list[Any]]:
     """Sorted ``(task_ids, values)`` of a ``{task: value}`` mapping whose keys are task ids
-    (``int``) or Meta-World task names (resolved with :func:`torchrl_core.envs.task_id`)."""
+    (``int``) or Meta-World task names (resolved with :func:`torchrl_core.tasks.task_id`)."""
     if not entries:
         raise ValueError(f"{owner}: the mapping of tasks is empty.")
     resolved: dict[int, Any] = {}
@@ -76,8 +78,6 @@ def task_table(
         if isinstance(key, torch.Tensor) and key.numel() == 1:
             key = key.item()
         if isinstance(key, str):
-            from torchrl_core.envs.tasks import task_id
-
             tid = task_id(key)
         elif isinstance(key, int) and not isinstance(key, bool):
             tid = int(key)
@@ -95,6 +95,4 @@ def task_table(
 
 def describe_task_ids(ids: list[int]) -> str:
     """``"18 (drawer-open-v3), 35 (push-v3)"``: ids with their Meta-World names when known."""
-    from torchrl_core.envs.tasks import ALL_TASKS
-
     return ", ".join(f"{i} ({ALL_TASKS[i]})" if 0 <= i < len(ALL_TASKS) else str(i) for i in ids)

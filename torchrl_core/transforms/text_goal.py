@@ -11,6 +11,7 @@ import torch
 import torch.nn.functional as F
 from tensordict import NestedKey
 
+from torchrl_core.tasks import TASK_INSTRUCTIONS
 from torchrl_core.transforms._utils import task_table
 from torchrl_core.transforms.goal import GoalTableTransform
 
@@ -139,8 +140,6 @@ class TextGoalTransform(GoalTableTransform):
         model: str = DEFAULT_TEXT_MODEL,
     ) -> None:
         if instructions is None:
-            from torchrl_core.envs.tasks import TASK_INSTRUCTIONS
-
             instructions = dict(TASK_INSTRUCTIONS)
         if isinstance(instructions, str):
             ids, texts = None, [instructions]
