@@ -350,7 +350,7 @@ def test_mixed_action_free_sources(tmp_path):
     from torchrl_core.data import SOURCE_SEED_STRIDE, ActionFreeSource
     from torchrl_core.pipeline.outcome_training import (
         OutcomeTrainingConfig,
-        _find_stage1_datasets,
+        find_stage1_datasets,
     )
 
     extra = [
@@ -366,7 +366,7 @@ def test_mixed_action_free_sources(tmp_path):
     assert other["seeds"][0] == SEED_OFFSETS["action_free"] + SOURCE_SEED_STRIDE
     assert not set(main["seeds"]) & set(other["seeds"])
     cfg = OutcomeTrainingConfig(data=[str(tmp_path)], out=str(tmp_path / "run"))
-    assert sorted(ds.root for ds in _find_stage1_datasets(cfg)) == sorted(paths.values())
+    assert sorted(ds.root for ds in find_stage1_datasets(cfg)) == sorted(paths.values())
     stamp = (paths["action_free_2"] / "metadata.json").stat().st_mtime_ns
     again = generate_task_datasets("reach", tmp_path, {"action_free": 2}, resume=True, **kw)
     assert again == paths and (paths["action_free_2"] / "metadata.json").stat().st_mtime_ns == stamp

@@ -29,9 +29,9 @@ from torchrl_core.pipeline._device import (
     set_rng_states,
     to_cpu,
 )
+from torchrl_core.pipeline.goal_prototypes import build_prototype_bank
 from torchrl_core.pipeline.policy_training import PolicyTrainingConfig, load_policy, train_policy
 from torchrl_core.pipeline.study import StudyConfig, load_study_config
-from torchrl_core.prototypes import GoalPrototypeBank
 
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 
@@ -50,9 +50,7 @@ def stage12(tmp_path_factory):
     )
     enc = train_outcome_encoder(_stage1_cfg(demos, root / "encoder"), progress=False)
     encoder, _, _ = load_outcome_encoder(enc.encoder_path)
-    bank = GoalPrototypeBank.build(
-        encoder, demos, obs_key="state", num_clusters=2, top_k=1, n_init=1
-    )
+    bank = build_prototype_bank(encoder, demos, obs_key="state", num_clusters=2, top_k=1, n_init=1)
     bank.save(root / "prototypes.pt")
     return {"demos": demos, "encoder": enc.encoder_path, "prototypes": root / "prototypes.pt"}
 

@@ -175,7 +175,7 @@ def test_existing_path(tmp_path: Path) -> None:
 
 def test_converted_data_feeds_stage1_and_stage2(tmp_path: Path) -> None:
     from torchrl_core.pipeline import OutcomeTrainingConfig, train_outcome_encoder
-    from torchrl_core.prototypes import GoalPrototypeBank
+    from torchrl_core.pipeline.goal_prototypes import build_prototype_bank
 
     root = tmp_path / "demos"
     write_action_free_dataset(
@@ -211,7 +211,7 @@ def test_converted_data_feeds_stage1_and_stage2(tmp_path: Path) -> None:
     from torchrl_core.modules import load_outcome_encoder
 
     encoder, _, _ = load_outcome_encoder(result.encoder_path)
-    bank = GoalPrototypeBank.build(encoder, root, obs_key="state", num_clusters=2, top_k=1)
+    bank = build_prototype_bank(encoder, root, obs_key="state", num_clusters=2, top_k=1)
     assert bank["reach"].shape == (64,)
 
 

@@ -59,11 +59,11 @@ from torchrl_core.objectives import (
     TerminalNCELoss,
     TimeToGoalLoss,
 )
+from torchrl_core.pipeline.goal_prototypes import terminal_embeddings
 from torchrl_core.prototypes import (
     GoalPrototypeBank,
     build_goal_prototype,
     fit_goal_prototype,
-    terminal_embeddings,
 )
 from torchrl_core.transforms import (
     GoalPrototypeTransform,

@@ -49,6 +49,7 @@ from torchrl_core.data import dataset as dataset_module
 from torchrl_core.data.dataset import DatasetIntegrityError, verify_demo_dataset
 from torchrl_core.modules import load_outcome_encoder
 from torchrl_core.pipeline import OutcomeTrainingConfig, PolicyConfig, train_outcome_encoder
+from torchrl_core.pipeline.goal_prototypes import build_prototype_bank
 from torchrl_core.pipeline.policy_training import PolicyTrainingConfig, load_policy, train_policy
 from torchrl_core.pipeline.study import _read_cell_result
 from torchrl_core.prototypes import GoalPrototypeBank
@@ -151,7 +152,7 @@ def artefacts(tmp_path_factory):
     generate_task_datasets("reach", demos, COUNTS, observation=STATE, progress=False)
     stage1 = train_outcome_encoder(_stage1_cfg(demos, root / "stage1"), progress=False)
     encoder, _, _ = load_outcome_encoder(stage1.encoder_path)
-    bank = GoalPrototypeBank.build(encoder, demos, obs_key="state", num_clusters=2, top_k=1)
+    bank = build_prototype_bank(encoder, demos, obs_key="state", num_clusters=2, top_k=1)
     bank.save(root / "prototypes.pt")
     stage3 = train_policy(_stage3_cfg(demos, root / "stage3"), progress=False)
     return {

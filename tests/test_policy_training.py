@@ -20,6 +20,7 @@ from torchrl_core.pipeline import (
     make_policy_env,
     train_outcome_encoder,
 )
+from torchrl_core.pipeline.goal_prototypes import build_prototype_bank
 from torchrl_core.pipeline.policy_training import (
     PolicyTrainingConfig,
     load_policy,
@@ -58,9 +59,7 @@ def stage12(tmp_path_factory):
         progress=False,
     )
     encoder, _, _ = load_outcome_encoder(enc.encoder_path)
-    bank = GoalPrototypeBank.build(
-        encoder, demos, obs_key="state", num_clusters=2, top_k=1, n_init=1
-    )
+    bank = build_prototype_bank(encoder, demos, obs_key="state", num_clusters=2, top_k=1, n_init=1)
     bank.save(root / "prototypes.pt")
     return {"demos": demos, "encoder": enc.encoder_path, "prototypes": root / "prototypes.pt"}
 
@@ -282,7 +281,7 @@ def test_resume_matches_uninterrupted(stage12, tmp_path):
 
 def test_missing_prototype_for_a_task_is_a_clear_error(stage12, tmp_path):
     encoder, _, _ = load_outcome_encoder(stage12["encoder"])
-    bank = GoalPrototypeBank.build(
+    bank = build_prototype_bank(
         encoder, stage12["demos"] / "reach-v3", obs_key="state", num_clusters=2, top_k=1, n_init=1
     )
     bank.save(tmp_path / "reach_only.pt")

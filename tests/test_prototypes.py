@@ -17,12 +17,12 @@ from torchrl_core.data import (
 )
 from torchrl_core.envs import task_id
 from torchrl_core.modules import encoder_fingerprint, encoder_preset, save_outcome_encoder
+from torchrl_core.pipeline.goal_prototypes import build_prototype_bank, terminal_embeddings
 from torchrl_core.prototypes import (
     PROTOTYPE_FORMAT,
     GoalPrototypeBank,
     build_goal_prototype,
     fit_goal_prototype,
-    terminal_embeddings,
 )
 
 D = 16
@@ -179,7 +179,7 @@ def setup(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def bank(setup):
-    return GoalPrototypeBank.build(
+    return build_prototype_bank(
         setup["encoder"],
         setup["root"],
         obs_key="state",
@@ -275,7 +275,7 @@ def test_bank_clamps_few_embeddings(setup):
     handler.emit = lambda record: messages.append(record.getMessage())
     torchrl_logger.addHandler(handler)
     try:
-        bank = GoalPrototypeBank.build(
+        bank = build_prototype_bank(
             setup["encoder"],
             [setup["root"] / "reach-v3" / "action_free"],
             obs_key="state",
@@ -294,13 +294,13 @@ def test_bank_clamps_few_embeddings(setup):
 def test_bank_bad_input(setup):
     enc = setup["encoder"]
     with pytest.raises(ValueError, match="no action-free dataset"):
-        GoalPrototypeBank.build(enc, setup["root"], obs_key="state", tasks=["drawer-open"])
+        build_prototype_bank(enc, setup["root"], obs_key="state", tasks=["drawer-open"])
     with pytest.raises(ValueError, match="no action-free dataset"):
-        GoalPrototypeBank.build(enc, [setup["root"] / "reach-v3" / "failed"], obs_key="state")
+        build_prototype_bank(enc, [setup["root"] / "reach-v3" / "failed"], obs_key="state")
     with pytest.raises(ValueError, match="accepted values"):
-        GoalPrototypeBank.build(enc, setup["root"], obs_key="state", method="best")
+        build_prototype_bank(enc, setup["root"], obs_key="state", method="best")
     with pytest.raises(ValueError, match="point_cloud"):
-        GoalPrototypeBank.build(enc, setup["root"], obs_key="point_cloud")
+        build_prototype_bank(enc, setup["root"], obs_key="point_cloud")
     with pytest.raises(ValueError, match="at least one task"):
         GoalPrototypeBank({})
     with pytest.raises(ValueError, match="different sizes"):
@@ -308,7 +308,7 @@ def test_bank_bad_input(setup):
 
 
 def test_bank_mean_method(setup):
-    bank = GoalPrototypeBank.build(
+    bank = build_prototype_bank(
         setup["encoder"], setup["root"], obs_key="state", method="mean", tasks=["reach"]
     )
     assert bank.tasks == ("reach-v3",)

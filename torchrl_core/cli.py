@@ -395,7 +395,7 @@ def _add_build_prototypes(sub: argparse._SubParsersAction) -> None:
 def _cmd_build_prototypes(args: argparse.Namespace) -> int:
     from torchrl_core.data import DEFAULT_TERMINAL_WINDOW
     from torchrl_core.modules import load_outcome_encoder
-    from torchrl_core.prototypes import GoalPrototypeBank
+    from torchrl_core.pipeline import build_prototype_bank
 
     if os.path.exists(args.out) and not args.overwrite:
         raise FileExistsError(f"{args.out} already exists; pass --overwrite to replace it.")
@@ -406,7 +406,7 @@ def _cmd_build_prototypes(args: argparse.Namespace) -> int:
     window = args.window if args.window is not None else stage1.get("window")
     window = DEFAULT_TERMINAL_WINDOW if window is None else window
     num_points = args.num_points if args.num_points is not None else stage1.get("num_points")
-    bank = GoalPrototypeBank.build(
+    bank = build_prototype_bank(
         encoder,
         args.data,
         obs_key=obs_key,

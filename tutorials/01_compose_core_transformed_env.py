@@ -50,8 +50,13 @@ from torchrl_core.data import (
 )
 from torchrl_core.envs import make_metaworld_env, task_id
 from torchrl_core.modules import load_outcome_encoder
-from torchrl_core.pipeline import OutcomeTrainingConfig, train_outcome_encoder
-from torchrl_core.prototypes import GoalPrototypeBank, build_goal_prototype, terminal_embeddings
+from torchrl_core.pipeline import (
+    OutcomeTrainingConfig,
+    build_prototype_bank,
+    terminal_embeddings,
+    train_outcome_encoder,
+)
+from torchrl_core.prototypes import build_goal_prototype
 from torchrl_core.transforms import GoalPrototypeTransform, OutcomeEmbeddingTransform
 
 torch.manual_seed(0)
@@ -117,13 +122,13 @@ print(
 # Stage II embeds the *terminal window* (last `w = 5` observations) of every successful
 # action-free demo with the frozen encoder, runs K-Means on those embeddings, keeps the `TOP_K`
 # biggest clusters and averages their centres (equation 5). `terminal_embeddings` and
-# `build_goal_prototype` are the two steps; `GoalPrototypeBank.build` does both for every task
+# `build_goal_prototype` are the two steps; `build_prototype_bank` does both for every task
 # and records how the prototype was made (and which encoder it belongs to).
 
 # %%
 z_terminal = terminal_embeddings(encoder, DemoDataset(action_free), obs_key="point_cloud")
 z_goal = build_goal_prototype(z_terminal, num_clusters=NUM_CLUSTERS, top_k=TOP_K)
-bank = GoalPrototypeBank.build(
+bank = build_prototype_bank(
     encoder,
     action_free,
     obs_key="point_cloud",

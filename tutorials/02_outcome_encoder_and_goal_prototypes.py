@@ -61,8 +61,12 @@ from torchrl_core.objectives import (
     TerminalNCELoss,
     TimeToGoalLoss,
 )
-from torchrl_core.pipeline import embed_frames, evaluate_outcome_encoder
-from torchrl_core.prototypes import GoalPrototypeBank, fit_goal_prototype, terminal_embeddings
+from torchrl_core.pipeline import (
+    build_prototype_bank,
+    evaluate_outcome_encoder,
+    terminal_embeddings,
+)
+from torchrl_core.prototypes import fit_goal_prototype
 
 OUT = Path("outputs/tutorial_02")
 OUT.mkdir(parents=True, exist_ok=True)
@@ -269,8 +273,8 @@ print(diagnostics)
 
 # %%
 encoder.eval()
-z_held = embed_frames(encoder, held_out_frames.get(OBS_KEY))
 with torch.no_grad():
+    z_held = encoder(held_out_frames.get(OBS_KEY))
     ttg_pred = heads.time_to_goal(z_held).squeeze(-1)
 valid = held_out_frames["ttg_valid"].squeeze(-1)
 task_of = held_out_frames["task_id"]
@@ -308,12 +312,12 @@ mean_proto = fit_goal_prototype(z_star, method="mean").prototype
 print(f"cosine(top-K prototype, plain mean) = {float(fit.prototype @ mean_proto):.3f}")
 
 # %% [markdown]
-# `GoalPrototypeBank.build` does this for every task (it reads only the action-free datasets)
+# `build_prototype_bank` does this for every task (it reads only the action-free datasets)
 # and records the encoder's fingerprint, so that Stage III refuses prototypes made with another
 # encoder. `bank.save(...)` / `GoalPrototypeBank.load(..., encoder=...)` keep it on disk.
 
 # %%
-bank = GoalPrototypeBank.build(
+bank = build_prototype_bank(
     encoder, train_sets, obs_key=OBS_KEY, num_clusters=NUM_CLUSTERS, top_k=TOP_K, window=WINDOW
 )
 print(bank)

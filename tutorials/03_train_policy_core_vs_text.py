@@ -52,6 +52,7 @@ from torchrl_core.pipeline import (
     OutcomeTrainingConfig,
     PolicyConfig,
     build_policy,
+    build_prototype_bank,
     evaluate_policy,
     make_chunk_actor,
     make_policy_env,
@@ -59,7 +60,6 @@ from torchrl_core.pipeline import (
     wilson_interval,
 )
 from torchrl_core.pipeline.policy_training import PolicyTrainingConfig, load_policy, train_policy
-from torchrl_core.prototypes import GoalPrototypeBank
 from torchrl_core.transforms import (
     GoalPrototypeTransform,
     OutcomeEmbeddingTransform,
@@ -94,7 +94,7 @@ SEED = 0
 # Robot demos (with actions) train the policy; action-free demos from another demonstrator
 # (slower, noisy) and failed demos train the outcome encoder. Tutorial 02 opens up Stages I and II;
 # here the packaged calls do them: `train_outcome_encoder` writes `encoder.pt`, and
-# `GoalPrototypeBank.build` makes the goal prototype `z_goal` of the task.
+# `build_prototype_bank` makes the goal prototype `z_goal` of the task.
 
 # %%
 root = Path(tempfile.mkdtemp())
@@ -123,7 +123,7 @@ stage1 = train_outcome_encoder(
 )
 encoder, encoder_cfg, _ = load_outcome_encoder(stage1.encoder_path)
 encoder = encoder.eval().requires_grad_(False)  # frozen from here on
-bank = GoalPrototypeBank.build(encoder, demos, obs_key=OBS, num_clusters=8, top_k=3)
+bank = build_prototype_bank(encoder, demos, obs_key=OBS, num_clusters=8, top_k=3)
 bank.save(root / "prototypes.pt")
 print({k: round(v, 3) for k, v in stage1.diagnostics.items() if k in ("ttg_mae", "terminal_auroc")})
 
@@ -151,7 +151,9 @@ def policy_config(goal):
 core_cfg, text_cfg = policy_config("core"), policy_config("text")
 print(f"core: z_t={core_cfg.needs_z_t}, goal_dim={core_cfg.goal_dim}")
 instruction = TASK_INSTRUCTIONS[resolve_task_name(TASK)]
-print(f"text: z_t={text_cfg.needs_z_t}, z_goal_dim={text_cfg.z_goal_dim}, instruction {instruction!r}")
+print(
+    f"text: z_t={text_cfg.needs_z_t}, z_goal_dim={text_cfg.z_goal_dim}, instruction {instruction!r}"
+)
 
 # %% [markdown]
 # ## CORE, the training loop by hand

@@ -55,8 +55,7 @@ from torchrl_core.data import (
 )
 from torchrl_core.envs import make_metaworld_env, resolve_task_name
 from torchrl_core.modules import load_outcome_encoder
-from torchrl_core.pipeline import OutcomeTrainingConfig, embed_frames, train_outcome_encoder
-from torchrl_core.prototypes import GoalPrototypeBank
+from torchrl_core.pipeline import OutcomeTrainingConfig, build_prototype_bank, train_outcome_encoder
 
 OUT = Path("outputs/tutorial_05")
 OUT.mkdir(parents=True, exist_ok=True)
@@ -346,7 +345,7 @@ print(
 
 # %%
 encoder, _, _ = load_outcome_encoder(result.encoder_path)
-bank = GoalPrototypeBank.build(encoder, CORE_ROOT, obs_key="state", num_clusters=3, top_k=2)
+bank = build_prototype_bank(encoder, CORE_ROOT, obs_key="state", num_clusters=3, top_k=2)
 print(bank, bank.metadata["tasks"][resolve_task_name(TASK)]["num_episodes"], "episodes")
 
 # %% [markdown]
@@ -376,7 +375,8 @@ for path in find_demo_datasets(CORE_ROOT):
     )
     for episode in ds.episodes():
         states = torch.cat([episode["state"], episode["next", "state"][-1:]])
-        cosine = embed_frames(encoder, states) @ z_goal
+        with torch.no_grad():
+            cosine = encoder(states) @ z_goal
         ax_cos.plot(np.linspace(0, 1, len(cosine)), cosine, color=color, alpha=0.7)
 for color, label in (
     ("tab:green", "(a) recorded, success"),

@@ -24,38 +24,7 @@ from torchrl_core.data.terminal_sampler import (
     TerminalContrastiveSampler,
 )
 
-__all__ = ["embed_frames", "evaluate_outcome_encoder", "plot_outcome_embeddings"]
-
-
-@torch.no_grad()
-def embed_frames(
-    encoder: nn.Module, observations: torch.Tensor, batch_size: int = 256
-) -> torch.Tensor:
-    """Embeds ``[F, ...]`` observations in chunks (bounded memory).
-
-    Runs without gradient, with the encoder in whatever mode it is in (call ``encoder.eval()``
-    first for a deterministic embedding).
-
-    Args:
-        encoder: maps ``[B, ...]`` observations to ``[B, D]`` embeddings.
-        observations: ``[F, ...]`` observations.
-        batch_size: observations per chunk.
-
-    Returns:
-        ``[F, D]`` embeddings, detached.
-
-    Examples:
-        >>> import torch
-        >>> from torchrl_core.modules import OutcomeEncoder, StateEncoder
-        >>> encoder = OutcomeEncoder(StateEncoder(18, hidden_dims=(32,), out_dim=32), embed_dim=8)
-        >>> states = torch.randn(10, 18)
-        >>> z = embed_frames(encoder, states, batch_size=4)  # chunks of 4, 4 and 2
-        >>> z.shape, z.requires_grad
-        (torch.Size([10, 8]), False)
-        >>> torch.allclose(z, encoder(states))
-        True
-    """
-    return torch.cat([encoder(chunk) for chunk in observations.split(batch_size)])
+__all__ = ["evaluate_outcome_encoder", "plot_outcome_embeddings"]
 
 
 @torch.no_grad()
@@ -161,8 +130,8 @@ def evaluate_outcome_encoder(
     try:
         if frames.shape[0] == 0:
             return {"terminal_retrieval_top1": None, "ttg_mae": None, "terminal_auroc": None}
-        z = embed_frames(encoder, frames.get(obs_key))
-        with torch.no_grad():
+        with torch.no_grad():  # in chunks of 256 frames: bounded memory on long datasets
+            z = torch.cat([encoder(chunk) for chunk in frames.get(obs_key).split(256)])
             ttg = heads.time_to_goal(z)
             logit = heads.terminal_logit(z).squeeze(-1)
         valid = frames["ttg_valid"].squeeze(-1)
@@ -224,8 +193,9 @@ def plot_outcome_embeddings(z: torch.Tensor, frames: TensorDictBase, path: str |
         >>> from pathlib import Path
         >>> from matplotlib.image import imread
         >>> folder = Path(tempfile.mkdtemp())
-        >>> png = plot_outcome_embeddings(embed_frames(encoder, frames["state"]), frames,
-        ...                               folder / "embeddings.png")
+        >>> with torch.no_grad():
+        ...     z = encoder(frames["state"])
+        >>> png = plot_outcome_embeddings(z, frames, folder / "embeddings.png")
         >>> imread(png).shape  # height, width, RGBA
         (600, 780, 4)
         >>> shutil.rmtree(folder)

@@ -250,7 +250,7 @@ class OutcomeTrainingResult:
     samples_per_second: float
 
 
-def _find_stage1_datasets(cfg: OutcomeTrainingConfig) -> list[DemoDataset]:
+def find_stage1_datasets(cfg: OutcomeTrainingConfig) -> list[DemoDataset]:
     paths: list[Path] = []
     for p in map(Path, cfg.data):
         paths += [p] if (p / "metadata.json").is_file() else find_demo_datasets(p)
@@ -359,7 +359,7 @@ def _train_outcome_encoder(
     checkpoint_path = ctx.run_on_main(start_run_dir)  # under DDP: rank 0 only, errors on all
     torch.manual_seed(cfg.seed)
 
-    datasets = _find_stage1_datasets(cfg)
+    datasets = find_stage1_datasets(cfg)
     frames = build_outcome_frames(
         datasets, cfg.obs_key, window=cfg.window, num_points=cfg.num_points
     )

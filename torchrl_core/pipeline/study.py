@@ -43,13 +43,24 @@ from torchrl_core.data import (
     ActionFreeSource,
     DemonstratorConfig,
     ObservationConfig,
+    build_outcome_frames,
     check_generation_backend,
     generate_task_datasets,
 )
+from torchrl_core.data.demonstrators import DEMONSTRATORS
+from torchrl_core.envs import TABLE_CROP_BOX, WORKSPACE_CROP_BOX
+from torchrl_core.modules import load_outcome_encoder, save_outcome_encoder
 from torchrl_core.pipeline._device import check_device_name, resolve_device
 from torchrl_core.pipeline.evaluation import check_eval_backend
+from torchrl_core.pipeline.goal_prototypes import build_prototype_bank
+from torchrl_core.pipeline.outcome_training import (
+    OutcomeTrainingConfig,
+    find_stage1_datasets,
+    train_outcome_encoder,
+)
 from torchrl_core.pipeline.policy_config import BACKBONE_NAMES, GOAL_METHODS, PolicyConfig
-from torchrl_core.pipeline.results import CellResult, write_report
+from torchrl_core.pipeline.policy_training import PolicyTrainingConfig, load_policy, train_policy
+from torchrl_core.pipeline.results import CellResult, plot_success_sweep, summarise, write_report
 from torchrl_core.tasks import TASK_GROUPS, resolve_task_name
 
 __all__ = [
@@ -98,7 +109,6 @@ _STAGE2_DEFAULTS: dict[str, Any] = {"method": "topk", "num_clusters": 8, "top_k"
 
 def _check_extra_sources(value: Any, where: str) -> None:
     """``action_free_extra``: a list of ``{"count", "demonstrator", "remove_robot"}``."""
-    from torchrl_core.data.demonstrators import DEMONSTRATORS
 
     accepted = (
         f"a list of {{'count': int >= 0, 'demonstrator': one of {list(DEMONSTRATORS)}, "
@@ -487,7 +497,6 @@ class _Runner:
 
     def view_settings(self, setting: StudySetting) -> dict[str, Any]:
         """The :class:`~torchrl_core.data.ObservationConfig` fields a setting's demos render with."""
-        from torchrl_core.envs import TABLE_CROP_BOX, WORKSPACE_CROP_BOX
 
         d = self.demo_settings(setting)
         visible = bool(d.get("goal_visible", False))
@@ -552,11 +561,6 @@ class _Runner:
         return {**base, **self.cfg.stage1, **setting.stage1, "seed": seed}
 
     def encoder(self, setting: StudySetting, seed: int, demos: Path) -> tuple[Path, float]:
-        from torchrl_core.pipeline.outcome_training import (
-            OutcomeTrainingConfig,
-            train_outcome_encoder,
-        )
-
         s1 = self.stage1_settings(setting, seed)
         folder = self.out / "encoders" / _key(demos.name, s1) / f"seed{seed}"
         path = folder / "encoder.pt"
@@ -585,8 +589,6 @@ class _Runner:
         self, s1: dict[str, Any], demos: Path, path: Path, state_dim: int
     ) -> None:
         """A frozen, randomly initialised encoder of the same architecture (Figure 6)."""
-        from torchrl_core.modules import save_outcome_encoder
-        from torchrl_core.pipeline.outcome_training import OutcomeTrainingConfig
 
         cfg = OutcomeTrainingConfig(
             data=[str(demos)], out=str(path.parent), tasks=self.cfg.tasks, **s1
@@ -597,11 +599,9 @@ class _Runner:
         encoder = enc_cfg.build_encoder()
         if encoder.input_normalizer is not None:
             # the same input scaling as the trained encoder's: only the weights differ
-            from torchrl_core.data import build_outcome_frames
-            from torchrl_core.pipeline.outcome_training import _find_stage1_datasets
 
             frames = build_outcome_frames(
-                _find_stage1_datasets(cfg),
+                find_stage1_datasets(cfg),
                 cfg.obs_key,
                 window=cfg.window,
                 num_points=cfg.num_points,
@@ -613,9 +613,6 @@ class _Runner:
 
     # --------------------------------------------------------------- Stage II
     def prototypes(self, setting: StudySetting, encoder: Path, demos: Path) -> tuple[Path, float]:
-        from torchrl_core.modules import load_outcome_encoder
-        from torchrl_core.prototypes import GoalPrototypeBank
-
         s2 = {**_STAGE2_DEFAULTS, **self.cfg.stage2, **setting.stage2}
         path = self.out / "prototypes" / f"{_key(str(encoder), s2)}.pt"
         if path.is_file():
@@ -624,7 +621,7 @@ class _Runner:
         model, _, extra = load_outcome_encoder(encoder)
         model.eval().requires_grad_(False)
         stage1 = extra.get("stage1") or {}
-        bank = GoalPrototypeBank.build(
+        bank = build_prototype_bank(
             model,
             demos,
             obs_key=stage1.get("obs_key", "state"),
@@ -725,13 +722,6 @@ class _Runner:
         return PolicyConfig(backbone=backbone, goal=goal, **policy_kw)
 
     def run_cell(self, cell: StudyCell) -> list[CellResult]:
-        from torchrl_core.modules import load_outcome_encoder
-        from torchrl_core.pipeline.policy_training import (
-            PolicyTrainingConfig,
-            load_policy,
-            train_policy,
-        )
-
         folder = self.out / "cells" / cell.folder
         result_file = folder / "result.json"
         fingerprint = self.cell_fingerprint(cell)
@@ -1024,7 +1014,6 @@ def _sweep_section(
     runner: _Runner, by_cell: list[tuple[StudyCell, list[CellResult]]], report_dir: Path
 ) -> str:
     """Figure 5: success vs the swept demo count (plot + table); empty when nothing is swept."""
-    from torchrl_core.pipeline.results import plot_success_sweep, summarise
 
     key = _demo_sweep(runner)
     if key is None or not by_cell:
