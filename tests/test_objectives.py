@@ -211,6 +211,33 @@ def test_in_batch_negatives_mask_same_task():
     assert abs(out.item() - hand_nce(h, p, n, 0.1, [0, 1, 2, 3])) > 1e-3
 
 
+def test_nce_gather_hook_gives_the_whole_batch_loss():
+    """A process that holds half the batch and gathers the other half's rows computes the
+    single-process loss: the hook a data-parallel run passes (``DistributedContext.all_gather``)."""
+    h, p, n = random_nce(b=4, m=2, seed=4)
+    task = torch.tensor([0, 1, 0, 1])
+    whole = TerminalNCELoss(nn.Identity(), in_batch_negatives=True)(nce_batch(h, p, n, task))
+    # the other process's rows, in the order the loss gathers: anchors, positives, negatives, ids
+    others = iter([h[2:], p[2:], n[2:], task[2:]])
+    half = TerminalNCELoss(
+        nn.Identity(), in_batch_negatives=True, gather=lambda t: torch.cat([t, next(others)])
+    )(nce_batch(h[:2], p[:2], n[:2], task[:2]))
+    for key in ("loss_nce", "nce_accuracy", "nce_pos_sim", "nce_neg_sim"):
+        assert torch.allclose(half[key], whole[key], atol=1e-6), key
+    with pytest.raises(TypeError, match="gather must be a callable"):
+        TerminalNCELoss(nn.Identity(), gather=3)
+
+
+def test_reduction_size_counts_what_the_mean_runs_over():
+    td = TensorDict(
+        {"ttg_valid": torch.tensor([[True], [False], [True]]), "is_terminal": torch.zeros(3, 1)},
+        batch_size=[3],
+    )
+    assert TimeToGoalLoss(nn.Identity(), nn.Identity()).reduction_size(td) == 2  # valid rows
+    assert TerminalClassificationLoss(nn.Identity(), nn.Identity()).reduction_size(td) == 3
+    assert TerminalNCELoss(nn.Identity()).reduction_size(td) == 3  # rows
+
+
 def test_in_batch_negatives_without_explicit_negatives():
     h, p, n = random_nce(b=4, m=2, seed=3)
     td = nce_batch(h, p, n, torch.arange(4))

@@ -108,6 +108,15 @@ class _OutcomeLoss(LossModule):
         super().set_keys(**kwargs)
         self._in_keys = None  # invalidate the cached in_keys
 
+    def reduction_size(self, tensordict: TensorDictBase) -> int:
+        """How many terms ``reduction="mean"`` averages over in ``tensordict`` (here: its rows).
+
+        Data-parallel training splits a batch into slices whose means must be weighed by their
+        share of these terms (:class:`~torchrl_core.pipeline.distributed.DistributedContext`);
+        a loss whose mean runs over something else (valid steps, valid rows) says so here.
+        """
+        return int(tensordict.batch_size.numel())
+
     def _missing(self, name: str, alternative: str | None = None) -> KeyError:
         key = getattr(self.tensor_keys, name)
         msg = f"{type(self).__name__}: the input tensordict has no entry {key!r} (key {name!r})"

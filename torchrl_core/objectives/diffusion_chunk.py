@@ -144,6 +144,14 @@ class DiffusionChunkLoss(_OutcomeLoss):
         k = self.tensor_keys
         return [k.action, k.condition, k.pad_mask]
 
+    def reduction_size(self, tensordict: TensorDictBase) -> int:
+        """The unpadded action steps (``pad_mask``) when present, else the rows: the mean of
+        ``reduction="mean"`` runs over the valid steps."""
+        is_pad = tensordict.get(self.tensor_keys.pad_mask, default=None)
+        if is_pad is None:
+            return super().reduction_size(tensordict)
+        return int((~is_pad.bool()).sum())
+
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Computes ``loss_diffusion`` on a batch (see the class docstring).

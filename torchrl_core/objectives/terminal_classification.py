@@ -112,6 +112,10 @@ class TerminalClassificationLoss(_OutcomeLoss):
         """Reads the observations at ``("step", key)``."""
         self.set_keys(observation=_prefixed("step", key))
 
+    def reduction_size(self, tensordict: TensorDictBase) -> int:
+        """Every ``is_terminal`` entry (rows, and step frames where there are several)."""
+        return int(self._require(tensordict, "is_terminal").numel())
+
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Computes ``loss_terminal`` and ``terminal_accuracy``.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -61,6 +62,13 @@ class TerminalNCELoss(_OutcomeLoss):
             encoder that already outputs unit vectors, as CORE's does). Defaults to ``True``.
         reduction (str): ``"mean"`` | ``"sum"`` | ``"none"`` over the rows. Defaults to
             ``"mean"``.
+        gather (callable, optional): ``[b, ...] -> [B, ...]``, this process's rows -> every
+            process's, in a fixed order, with gradient (for example
+            :meth:`~torchrl_core.pipeline.distributed.DistributedContext.all_gather`). Given,
+            each process embeds its own slice of the batch and the InfoNCE is computed over the
+            gathered embeddings (and ``task_id``): data-parallel training with the negatives of
+            the whole batch, as in a single process. Also settable later (``loss.gather =``).
+            Defaults to ``None`` (the batch is all there is).
 
     The input tensordict (batch ``[B]``) holds the entries named by :attr:`tensor_keys` (see
     :class:`TerminalNCELoss._AcceptedKeys`); where a precomputed embedding entry is present it
@@ -154,7 +162,10 @@ class TerminalNCELoss(_OutcomeLoss):
         symmetric: bool = True,
         normalize: bool = True,
         reduction: Literal["mean", "sum", "none"] = "mean",
+        gather: Callable[[torch.Tensor], torch.Tensor] | None = None,
     ) -> None:
+        if gather is not None and not callable(gather):
+            raise TypeError(f"gather must be a callable or None, got {type(gather).__name__}.")
         if isinstance(temperature, bool) or not isinstance(temperature, (int, float)):
             raise TypeError(f"temperature must be a float, got {temperature!r}.")
         if not (math.isfinite(temperature) and temperature > 0):
@@ -166,6 +177,7 @@ class TerminalNCELoss(_OutcomeLoss):
         self.symmetric = bool(symmetric)
         self.normalize = bool(normalize)
         self.reduction = _check_reduction(reduction)
+        self.gather = gather
         self.out_keys = ["loss_nce", "nce_accuracy", "nce_pos_sim", "nce_neg_sim"]
 
     def _build_in_keys(self) -> list[NestedKey]:
@@ -267,6 +279,9 @@ class TerminalNCELoss(_OutcomeLoss):
                 "negatives per anchor and in_batch_negatives is off: InfoNCE needs negatives "
                 "(the loss would be 0)."
             )
+        if self.gather is not None:  # this process's rows -> the whole batch's
+            h, p = self.gather(h), self.gather(p)
+            n = None if n is None else self.gather(n)
         batch_shape, dim = h.shape[:-1], h.shape[-1]
         h, p = self._unit(h).reshape(-1, dim), self._unit(p).reshape(-1, dim)
         if n is not None:
@@ -279,6 +294,8 @@ class TerminalNCELoss(_OutcomeLoss):
                 repr(self.tensor_keys.task_id),
                 owner=type(self).__name__,
             ).reshape(-1)
+            if self.gather is not None:
+                task = self.gather(task)
             if task.shape[0] != h.shape[0]:
                 raise ValueError(f"task_id has {task.shape[0]} entries for {h.shape[0]} anchors.")
             others_valid = task.unsqueeze(-1) != task.unsqueeze(0)  # same task -> masked out
@@ -296,7 +313,10 @@ class TerminalNCELoss(_OutcomeLoss):
         neg_count = sum(d[4].sum() for d in directions)
         return TensorDict(
             {
-                "loss_nce": self._reduce_loss(row_loss, tensordict),
+                # gathered rows: a per-row mask of this process's slice cannot apply to them
+                "loss_nce": self._reduce_loss(
+                    row_loss, tensordict if self.gather is None else None
+                ),
                 "nce_accuracy": hits.float().mean(),
                 "nce_pos_sim": directions[0][2].mean(),
                 "nce_neg_sim": neg_sum / neg_count.clamp_min(1),

@@ -131,6 +131,10 @@ class TimeToGoalLoss(_OutcomeLoss):
         """Reads the observations at ``("step", key)``."""
         self.set_keys(observation=_prefixed("step", key))
 
+    def reduction_size(self, tensordict: TensorDictBase) -> int:
+        """The valid rows (``mask``): what ``reduction="mean"`` averages over."""
+        return int(self._require(tensordict, "mask").bool().sum())
+
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Computes ``loss_ttg`` and ``ttg_mae`` over the rows with a valid target.

@@ -242,22 +242,16 @@ class DistributedContext:
         DDP averages the gradients over the ranks. A loss that is a mean over rows (MeanFlow)
         needs no correction with equal slices (the factor is 1); the DP3 loss is a mean over the
         valid (unpadded) steps, which the slices hold in different numbers, so rank ``r``
-        weighs its mean by ``world_size * valid_r / valid_total``.
+        weighs its mean by ``world_size * valid_r / valid_total``. Each loss says what its mean
+        runs over (``reduction_size(tensordict)``, as the losses of
+        :mod:`torchrl_core.objectives` do); a loss without it is taken as a mean over rows.
         """
         if not self.enabled:
             return 1.0
-        from torchrl_core.objectives import DiffusionChunkLoss
-
-        pad_key = "action_is_pad"
-        if (
-            isinstance(loss_module, DiffusionChunkLoss)
-            and loss_module.reduction == "mean"
-            and pad_key in batch.keys()
-        ):
-            local = int((~shard.get(pad_key)).sum())
-            total = int((~batch.get(pad_key)).sum())
-            return self.count_weight(local, total)
-        return self.count_weight(shard.shape[0], batch.shape[0])
+        size = getattr(loss_module, "reduction_size", None)
+        if size is None or getattr(loss_module, "reduction", "mean") != "mean":
+            return self.count_weight(shard.shape[0], batch.shape[0])
+        return self.count_weight(size(shard), size(batch))
 
     def count_weight(self, local: int, total: int) -> float:
         """``world_size * local / total``: the weight of a mean over ``local`` of ``total`` items.
@@ -550,14 +544,14 @@ class OutcomeTrainingStep(nn.Module):
     For a single process (``ctx`` not enabled) the forward is ``loss_module(batch)``, as a dict.
     Under DDP every rank passes the same global batch ``[B]`` and the module:
 
-    * encodes only this rank's rows (:meth:`DistributedContext.shard`): anchors, positives,
-      negatives and the auxiliary heads' step frames;
-    * all-gathers the anchors', positives' and negatives' embeddings *with gradient*
-      (:meth:`DistributedContext.all_gather`) and computes the terminal InfoNCE over the
-      global batch, with the global batch's ``task_id`` for the in-batch negatives: ``loss_nce``
-      and the ``nce_*`` metrics are the single-process ones on every rank. No weight: the
-      all-gather's backward gives this rank's rows the sum of the ``W`` ranks' (equal)
-      gradients, ``W * dL/dz``, and DDP's average divides by ``W``;
+    * runs the loss on this rank's rows only (:meth:`DistributedContext.shard`): anchors,
+      positives, negatives and the auxiliary heads' step frames are encoded there;
+    * hands the InfoNCE term the all-gather *with gradient* as its ``gather`` hook
+      (:meth:`DistributedContext.all_gather`, set on ``loss_module.nce_loss`` for the
+      duration of the forward), so that it runs over the global batch's embeddings and
+      ``task_id``: ``loss_nce`` and the ``nce_*`` metrics are the single-process ones on every
+      rank. No weight: the all-gather's backward gives this rank's rows the sum of the ``W``
+      ranks' (equal) gradients, ``W * dL/dz``, and DDP's average divides by ``W``;
     * computes the time-to-goal and terminal losses on its slice, weighted
       (:meth:`DistributedContext.count_weight`) so that DDP's average is the global batch's
       mean: the terminal BCE is a mean over rows (weight 1 with equal slices), the time-to-goal
@@ -600,65 +594,28 @@ class OutcomeTrainingStep(nn.Module):
         # a dict, not a TensorDict: DDP looks for the output's tensors (find_unused_parameters)
         if not self.ctx.enabled:
             return dict(self.loss_module(batch).items())
-        loss = self.loss_module
-        active = loss._active()
-        if not active:
-            raise RuntimeError("All of lambda_nce, lambda_ttg and lambda_term are 0.")
-        shard = self.ctx.shard(batch)
-        local = shard.copy()  # the shared step embedding is written in the copy only
-        if any(sub is not loss.nce_loss for _, sub, _ in active):
-            key = loss.tensor_keys.step_embedding
-            if local.get(key, default=None) is None:
-                local.set(
-                    key, loss._embed(loss.encoder, local, "step_observation", "step_embedding")
-                )
-        out: dict[str, torch.Tensor] = {}
-        for name, sub, weight in active:
-            if sub is loss.nce_loss:
-                result, loss_factor, metric_factor = self._global_nce(batch, shard), 1.0, 1.0
-            else:
-                result = sub(local)
+        shard, loss = self.ctx.shard(batch), self.loss_module
+        nce, previous = loss.nce_loss, loss.nce_loss.gather
+        nce.gather = self.ctx.all_gather  # the InfoNCE over every rank's rows
+        try:
+            out = dict(loss(shard).items())
+        finally:
+            nce.gather = previous
+        for name, sub, weight in (
+            ("loss_ttg", loss.ttg_loss, loss.lambda_ttg),
+            ("loss_terminal", loss.terminal_loss, loss.lambda_term),
+        ):
+            if weight > 0:
                 loss_factor, metric_factor = self._aux_factors(sub, batch, shard)
-            for key, value in result.items():
-                out[key] = value * (weight * loss_factor) if key == name else value * metric_factor
+                for key in sub.out_keys:
+                    out[key] = out[key] * (loss_factor if key == name else metric_factor)
         return out
-
-    def _global_nce(self, batch: TensorDictBase, shard: TensorDictBase) -> TensorDictBase:
-        """The InfoNCE of the global batch, from this rank's embeddings and the others'."""
-        from tensordict import TensorDict
-
-        nce, gather = self.loss_module.nce_loss, self.ctx.all_gather
-        keys = nce.tensor_keys
-        h = nce._embed(nce.encoder, shard, "anchor", "anchor_embedding")
-        p = nce._embed(nce.encoder, shard, "positive", "positive_embedding")
-        n = nce._embed(
-            nce.encoder,
-            shard,
-            "negatives",
-            "negatives_embedding",
-            required=not nce.in_batch_negatives,
-        )
-        td = TensorDict(
-            {keys.anchor_embedding: gather(h), keys.positive_embedding: gather(p)},
-            batch_size=batch.batch_size,
-        )
-        if n is not None:
-            td.set(keys.negatives_embedding, gather(n))
-        if nce.in_batch_negatives:
-            td.set(keys.task_id, nce._require(batch, "task_id"))
-        return nce(td)
 
     def _aux_factors(
         self, sub: nn.Module, batch: TensorDictBase, shard: TensorDictBase
     ) -> tuple[float, float]:
         """The weights of an auxiliary loss computed on the slice, and of its metric."""
-        if sub is self.loss_module.ttg_loss:  # a mean over the valid rows
-            local = int(sub._require(shard, "mask").bool().sum())
-            total = int(sub._require(batch, "mask").bool().sum())
-        else:  # the terminal BCE: a mean over every row (and step frame)
-            local = sub._require(shard, "is_terminal").numel()
-            total = sub._require(batch, "is_terminal").numel()
-        mean = self.ctx.count_weight(local, total)
+        mean = self.ctx.count_weight(sub.reduction_size(shard), sub.reduction_size(batch))
         if sub.reduction == "mean":
             return mean, mean
         if sub.reduction == "sum":
