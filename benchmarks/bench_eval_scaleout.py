@@ -33,8 +33,9 @@ from tensordict import TensorDict
 
 import torchrl_core  # noqa: F401  (MuJoCo's headless GL backend first)
 from torchrl_core.modules import ObsActionNormalizer
-from torchrl_core.pipeline import PolicyConfig, build_policy, make_chunk_actor, make_policy_env
+from torchrl_core.pipeline import make_chunk_actor, make_policy_env
 from torchrl_core.pipeline.evaluation import evaluate_policy, evaluate_policy_ray
+from torchrl_core.policies import PolicyConfig, build_policy
 
 NUM_ENVS = 2
 

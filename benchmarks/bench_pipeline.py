@@ -27,12 +27,11 @@ from tensordict import TensorDict
 
 from torchrl_core.modules import ObsActionNormalizer
 from torchrl_core.pipeline import (
-    PolicyConfig,
-    build_policy,
     evaluate_policy,
     make_chunk_actor,
     make_policy_env,
 )
+from torchrl_core.policies import PolicyConfig, build_policy
 
 
 def eval_throughput(episodes: int, max_steps: int, settings: list[tuple[str, int, bool]]) -> None:

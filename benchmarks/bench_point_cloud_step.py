@@ -24,7 +24,7 @@ from tensordict import TensorDict
 
 from torchrl_core.data import ChunkWindowBuffer
 from torchrl_core.modules import ObsActionNormalizer, PointNetEncoder, unet1d
-from torchrl_core.pipeline import PolicyConfig, build_policy
+from torchrl_core.policies import PolicyConfig, build_policy
 
 
 def _amax_forward(self, points: torch.Tensor) -> torch.Tensor:

@@ -16,8 +16,6 @@ from torchrl_core.data import ObservationConfig, generate_task_datasets
 from torchrl_core.modules import ObsActionNormalizer, load_outcome_encoder
 from torchrl_core.pipeline import (
     OutcomeTrainingConfig,
-    PolicyConfig,
-    build_policy,
     make_chunk_actor,
     make_policy_env,
     train_outcome_encoder,
@@ -32,6 +30,7 @@ from torchrl_core.pipeline._device import (
 from torchrl_core.pipeline.goal_prototypes import build_prototype_bank
 from torchrl_core.pipeline.policy_training import PolicyTrainingConfig, load_policy, train_policy
 from torchrl_core.pipeline.study import StudyConfig, load_study_config
+from torchrl_core.policies import PolicyConfig, build_policy
 
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 

@@ -44,7 +44,7 @@ from tensordict import TensorDict
 
 from torchrl_core.modules import ObsActionNormalizer, encoder_preset, make_ema
 from torchrl_core.objectives import OutcomeRepresentationLoss
-from torchrl_core.pipeline import OutcomeTrainingConfig, PolicyConfig, build_policy
+from torchrl_core.pipeline import OutcomeTrainingConfig
 from torchrl_core.pipeline.distributed import (
     DistributedContext,
     OutcomeTrainingStep,
@@ -55,6 +55,7 @@ from torchrl_core.pipeline.distributed import (
     rank_seed,
     shard_bounds,
 )
+from torchrl_core.policies import PolicyConfig, build_policy
 
 WORLD = 2
 GLOBAL_BATCH = 8

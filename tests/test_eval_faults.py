@@ -263,7 +263,8 @@ def test_policy_bundle_backends_and_study_key():
     from tensordict import TensorDict
 
     from torchrl_core.modules import ObsActionNormalizer
-    from torchrl_core.pipeline import PolicyBundle, PolicyConfig, StudyConfig, build_policy
+    from torchrl_core.pipeline import PolicyBundle, StudyConfig
+    from torchrl_core.policies import PolicyConfig, build_policy
 
     cfg = PolicyConfig(obs="state", goal="none", backbone="mp1")
     data = TensorDict(action=torch.rand(10, 4) * 2 - 1, state=torch.randn(10, 18), batch_size=[10])

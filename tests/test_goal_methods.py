@@ -9,7 +9,8 @@ from tensordict import TensorDict
 
 from torchrl_core.envs import ALL_TASKS, task_id
 from torchrl_core.modules import GoalConditioning
-from torchrl_core.pipeline import PolicyConfig, build_policy, load_policy, random_task_goals
+from torchrl_core.pipeline import load_policy, random_task_goals
+from torchrl_core.policies import PolicyConfig, build_policy
 from torchrl_core.transforms import GoalPrototypeTransform
 
 

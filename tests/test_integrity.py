@@ -48,10 +48,11 @@ from torchrl_core.data import (
 from torchrl_core.data import dataset as dataset_module
 from torchrl_core.data.dataset import DatasetIntegrityError, verify_demo_dataset
 from torchrl_core.modules import load_outcome_encoder
-from torchrl_core.pipeline import OutcomeTrainingConfig, PolicyConfig, train_outcome_encoder
+from torchrl_core.pipeline import OutcomeTrainingConfig, train_outcome_encoder
 from torchrl_core.pipeline.goal_prototypes import build_prototype_bank
 from torchrl_core.pipeline.policy_training import PolicyTrainingConfig, load_policy, train_policy
 from torchrl_core.pipeline.study import _read_cell_result
+from torchrl_core.policies import PolicyConfig
 from torchrl_core.prototypes import GoalPrototypeBank
 
 # spawn, not fork: a forked child of a process whose OpenMP pool has run (any earlier test with

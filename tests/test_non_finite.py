@@ -16,12 +16,12 @@ from torchrl_core.data import (
 from torchrl_core.objectives import DiffusionChunkLoss, OutcomeRepresentationLoss
 from torchrl_core.pipeline import (
     OutcomeTrainingConfig,
-    PolicyConfig,
     PolicyTrainingConfig,
     train_outcome_encoder,
     train_policy,
 )
 from torchrl_core.pipeline._finite import MAX_CONSECUTIVE_SKIPS, check_finite_frames
+from torchrl_core.policies import PolicyConfig
 
 
 @pytest.fixture(scope="module")

@@ -18,8 +18,8 @@ from torchrl_core.envs import (
     make_metaworld_env,
 )
 from torchrl_core.modules import ObsActionNormalizer, RangeNormalizer, encoder_preset
-from torchrl_core.pipeline import PolicyConfig, build_policy
 from torchrl_core.pipeline.policy_training import PolicyTrainingConfig, load_policy, train_policy
+from torchrl_core.policies import PolicyConfig, build_policy
 
 POINTS = 64
 

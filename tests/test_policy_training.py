@@ -14,8 +14,6 @@ from torchrl_core.data import SEED_OFFSETS, ObservationConfig, generate_task_dat
 from torchrl_core.modules import ema_decay, load_outcome_encoder, make_ema
 from torchrl_core.pipeline import (
     OutcomeTrainingConfig,
-    PolicyConfig,
-    build_policy,
     make_chunk_actor,
     make_policy_env,
     train_outcome_encoder,
@@ -26,6 +24,7 @@ from torchrl_core.pipeline.policy_training import (
     load_policy,
     train_policy,
 )
+from torchrl_core.policies import PolicyConfig, build_policy
 from torchrl_core.prototypes import GoalPrototypeBank
 
 TASKS = ("reach", "drawer-open")

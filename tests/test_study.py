@@ -318,7 +318,7 @@ def test_task_identity_reaches_every_method_of_a_multi_task_study_only(tmp_path)
     from tensordict import TensorDict
 
     from torchrl_core.envs import ALL_TASKS, task_id
-    from torchrl_core.pipeline import build_policy
+    from torchrl_core.policies import build_policy
 
     methods = ["mp1", "mp1+text", "mp1+core", "mp1+random_task_goal", "dp3+no_z_goal"]
     base = TINY | {"tasks": ["reach", "push"], "methods": methods}

@@ -439,8 +439,8 @@ def _cmd_build_prototypes(args: argparse.Namespace) -> int:
 
 
 def _add_train_policy(sub: argparse._SubParsersAction) -> None:
-    from torchrl_core.pipeline import BACKBONE_NAMES, GOAL_METHODS, OBSERVATIONS, POLICY_PRESETS
     from torchrl_core.pipeline.policy_training import PolicyTrainingConfig
+    from torchrl_core.policies import BACKBONE_NAMES, GOAL_METHODS, OBSERVATIONS, POLICY_PRESETS
 
     d = PolicyTrainingConfig.__dataclass_fields__
     p = sub.add_parser(
@@ -517,8 +517,8 @@ def _add_train_policy(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_train_policy(args: argparse.Namespace) -> int:
-    from torchrl_core.pipeline import PolicyConfig
     from torchrl_core.pipeline.policy_training import PolicyTrainingConfig, train_policy
+    from torchrl_core.policies import PolicyConfig
 
     policy = PolicyConfig(
         backbone=args.backbone,

@@ -50,8 +50,6 @@ from torchrl_core.envs import TASK_INSTRUCTIONS, resolve_task_name, task_id
 from torchrl_core.modules import ObsActionNormalizer, load_outcome_encoder, make_ema
 from torchrl_core.pipeline import (
     OutcomeTrainingConfig,
-    PolicyConfig,
-    build_policy,
     build_prototype_bank,
     evaluate_policy,
     make_chunk_actor,
@@ -60,6 +58,7 @@ from torchrl_core.pipeline import (
     wilson_interval,
 )
 from torchrl_core.pipeline.policy_training import PolicyTrainingConfig, load_policy, train_policy
+from torchrl_core.policies import PolicyConfig, build_policy
 from torchrl_core.transforms import (
     GoalPrototypeTransform,
     OutcomeEmbeddingTransform,

@@ -517,7 +517,7 @@ class TrainingStep(nn.Module):
     Examples:
         >>> from tensordict import TensorDict
         >>> from torchrl_core.modules import ObsActionNormalizer
-        >>> from torchrl_core.pipeline import PolicyConfig, build_policy
+        >>> from torchrl_core.policies import PolicyConfig, build_policy
         >>> frames = TensorDict({"action": torch.rand(32, 4), "state": torch.randn(32, 18)}, [32])
         >>> cfg = PolicyConfig(backbone="dp3", obs="state", horizon=8, n_action_steps=4,
         ...                    overrides={"down_dims": (16, 32)})

@@ -391,7 +391,8 @@ def evaluate_policy(
         RuntimeError: every round failed on env faults (nothing was evaluated).
 
     Examples:
-        >>> from torchrl_core.pipeline import PolicyConfig, build_policy, make_chunk_actor, make_policy_env
+        >>> from torchrl_core.pipeline import make_chunk_actor, make_policy_env
+        >>> from torchrl_core.policies import PolicyConfig, build_policy
         >>> from torchrl_core.modules import ObsActionNormalizer
         >>> from tensordict import TensorDict
         >>> import torch
@@ -502,7 +503,8 @@ def evaluate_policy_ray(
 
     Examples:
         >>> import functools
-        >>> from torchrl_core.pipeline import PolicyConfig, build_policy, make_chunk_actor, make_policy_env
+        >>> from torchrl_core.pipeline import make_chunk_actor, make_policy_env
+        >>> from torchrl_core.policies import PolicyConfig, build_policy
         >>> from torchrl_core.modules import ObsActionNormalizer
         >>> from tensordict import TensorDict
         >>> import torch
@@ -684,7 +686,8 @@ def evaluate_with_backend(
 
     Examples:
         >>> import functools
-        >>> from torchrl_core.pipeline import PolicyConfig, build_policy, make_chunk_actor, make_policy_env
+        >>> from torchrl_core.pipeline import make_chunk_actor, make_policy_env
+        >>> from torchrl_core.policies import PolicyConfig, build_policy
         >>> from torchrl_core.modules import ObsActionNormalizer
         >>> from tensordict import TensorDict
         >>> import torch

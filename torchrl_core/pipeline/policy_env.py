@@ -38,7 +38,7 @@ from torchrl.modules.tensordict_module.actors import MultiStepActorWrapper
 from torchrl_core.data.generation import SEED_OFFSETS
 from torchrl_core.envs import make_metaworld_env
 from torchrl_core.modules import GoalConditionedChunkPolicy
-from torchrl_core.pipeline.policy_config import PolicyConfig
+from torchrl_core.policies.config import PolicyConfig
 from torchrl_core.transforms import OutcomeEmbeddingTransform
 
 __all__ = ["ChunkSlice", "make_chunk_actor", "make_policy_env", "policy_env_obs_modes"]
@@ -56,7 +56,7 @@ def policy_env_obs_modes(cfg: PolicyConfig, encoder_obs_key: str | None = None) 
             reads ``z_t`` and does not read that observation itself.
 
     Examples:
-        >>> from torchrl_core.pipeline import PolicyConfig
+        >>> from torchrl_core.policies import PolicyConfig
         >>> policy_env_obs_modes(PolicyConfig(obs="point_cloud", goal="core"), "point_cloud")
         ('point_cloud', 'agent_pos')
         >>> policy_env_obs_modes(PolicyConfig(obs="state", goal="core"), "point_cloud")
@@ -140,7 +140,7 @@ def make_policy_env(
         **env_kwargs: more :func:`~torchrl_core.envs.make_metaworld_env` arguments.
 
     Examples:
-        >>> from torchrl_core.pipeline import PolicyConfig
+        >>> from torchrl_core.policies import PolicyConfig
         >>> cfg = PolicyConfig(obs="state", goal="none")
         >>> env = make_policy_env("reach", cfg, num_envs=2)
         >>> env.reset()["observation", "state"].shape
@@ -256,7 +256,7 @@ def make_chunk_actor(
     copied to its device and the chunk back.
 
     Examples:
-        >>> from torchrl_core.pipeline import PolicyConfig, build_policy
+        >>> from torchrl_core.policies import PolicyConfig, build_policy
         >>> cfg = PolicyConfig(obs="state", goal="none")
         >>> policy, _ = build_policy(cfg)
         >>> actor = make_chunk_actor(policy, cfg.n_obs_steps, cfg.n_action_steps)

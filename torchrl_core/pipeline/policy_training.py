@@ -65,8 +65,8 @@ from torchrl_core.pipeline.evaluation import (
     evaluate_policy,
     evaluate_with_backend,
 )
-from torchrl_core.pipeline.policy_config import PolicyConfig, build_policy, check_positive_int
 from torchrl_core.pipeline.policy_env import make_chunk_actor, make_policy_env
+from torchrl_core.policies.config import PolicyConfig, build_policy, check_positive_int
 from torchrl_core.tasks import TASK_INSTRUCTIONS, resolve_task_name, task_id
 from torchrl_core.transforms import GoalPrototypeTransform, OutcomeEmbeddingTransform
 

@@ -58,9 +58,9 @@ from torchrl_core.pipeline.outcome_training import (
     find_stage1_datasets,
     train_outcome_encoder,
 )
-from torchrl_core.pipeline.policy_config import BACKBONE_NAMES, GOAL_METHODS, PolicyConfig
 from torchrl_core.pipeline.policy_training import PolicyTrainingConfig, load_policy, train_policy
 from torchrl_core.pipeline.results import CellResult, plot_success_sweep, summarise, write_report
+from torchrl_core.policies.config import BACKBONE_NAMES, GOAL_METHODS, PolicyConfig
 from torchrl_core.tasks import TASK_GROUPS, resolve_task_name
 
 __all__ = [

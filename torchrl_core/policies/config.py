@@ -41,17 +41,16 @@ from torch import nn
 from torchrl_core.modules import (
     UNET_PRESETS,
     ChunkObservationEncoder,
-    ConditionalUnet1D,
-    DiffusionChunkActor,
     GoalConditionedChunkPolicy,
     GoalConditioning,
-    MeanFlowChunkActor,
     ObsActionNormalizer,
 )
-from torchrl_core.objectives import DiffusionChunkLoss, MeanFlowLoss
+from torchrl_core.policies.dp3 import DP3
+from torchrl_core.policies.mp1 import MP1
 from torchrl_core.tasks import ALL_TASKS
 
 __all__ = [
+    "BACKBONES",
     "BACKBONE_NAMES",
     "CHUNK_DEFAULTS",
     "GOAL_METHODS",
@@ -61,7 +60,9 @@ __all__ = [
     "build_policy",
 ]
 
-BACKBONE_NAMES = ("dp3", "mp1")
+#: backbone name -> its home (:mod:`~torchrl_core.policies.dp3`, :mod:`~torchrl_core.policies.mp1`)
+BACKBONES: dict[str, type] = {backbone.name: backbone for backbone in (DP3, MP1)}
+BACKBONE_NAMES = tuple(BACKBONES)
 
 #: goal method -> (GoalConditioning variant, source of z_goal or None).
 GOAL_METHODS: dict[str, tuple[str, str | None]] = {
@@ -214,13 +215,16 @@ class PolicyConfig:
                 f"unknown model-size override(s) {sorted(unknown)}; accepted: "
                 f"{sorted(POLICY_PRESETS['cpu'])}."
             )
-        if self.dispersive_weight < 0 or (self.dispersive_weight and self.backbone != "mp1"):
+        backbone = BACKBONES[self.backbone]
+        if self.dispersive_weight < 0 or (
+            self.dispersive_weight and "dispersive_weight" not in backbone.options
+        ):
             raise ValueError(
                 f"dispersive_weight must be >= 0 and is an mp1 option, got "
                 f"{self.dispersive_weight!r} with backbone {self.backbone!r}."
             )
         if self.num_inference_steps is None:
-            self.num_inference_steps = 10 if self.backbone == "dp3" else 1
+            self.num_inference_steps = backbone.default_inference_steps
 
     @property
     def variant(self) -> str:
@@ -340,23 +344,15 @@ def build_policy(
         z_goal_dim=cfg.z_goal_dim,
         num_tasks=cfg.num_tasks,
     )
-    dp3 = cfg.backbone == "dp3"
-    net = ConditionalUnet1D(
-        cfg.action_dim,
-        goal.out_dim,
+    backbone = BACKBONES[cfg.backbone]
+    loss, actor = backbone.build(
+        action_dim=cfg.action_dim,
+        cond_dim=goal.out_dim,
+        horizon=cfg.horizon,
         down_dims=sizes["down_dims"],
-        num_time_inputs=1 if dp3 else 2,
-        # MeanFlow times live in [0, 1]; scale them to the frequencies of 100 diffusion steps.
-        time_scale=1.0 if dp3 else 100.0,
+        num_inference_steps=cfg.num_inference_steps,
+        **{option: getattr(cfg, option) for option in backbone.options},
     )
-    if dp3:
-        loss: nn.Module = DiffusionChunkLoss(net, cfg.horizon, cfg.action_dim)
-        actor = DiffusionChunkActor.from_loss(loss, num_inference_steps=cfg.num_inference_steps)
-    else:
-        loss = MeanFlowLoss(
-            net, cfg.horizon, cfg.action_dim, dispersive_weight=cfg.dispersive_weight
-        )
-        actor = MeanFlowChunkActor.from_loss(loss, num_steps=cfg.num_inference_steps)
     policy = GoalConditionedChunkPolicy(
         obs_encoder,
         goal,
