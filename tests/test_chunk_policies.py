@@ -9,8 +9,8 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_core.modules import DiffusionChunkActor, DiffusionScheduleConfig, MeanFlowChunkActor
-from torchrl_core.objectives import DiffusionChunkLoss, MeanFlowLoss
+from torchrl_core.modules import DiffusionChunkActor, MeanFlowChunkActor
+from torchrl_core.objectives import DiffusionChunkLoss, DiffusionScheduleConfig, MeanFlowLoss
 
 H, A, C = 4, 2, 4
 

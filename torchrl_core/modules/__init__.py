@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from torchrl_core._chunk import DiffusionScheduleConfig
 from torchrl_core.modules.chunk_actors import DiffusionChunkActor, MeanFlowChunkActor
 from torchrl_core.modules.chunk_policy import GoalConditionedChunkPolicy
 from torchrl_core.modules.ema import ema_decay, make_ema
@@ -52,6 +51,5 @@ __all__ = [
     "RangeNormalizer",
     "SinusoidalTimeEmbedding",
     "DiffusionChunkActor",
-    "DiffusionScheduleConfig",
     "MeanFlowChunkActor",
 ]

@@ -18,7 +18,8 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from torchrl_core._chunk import DiffusionScheduleConfig, check_condition
+from torchrl_core._chunk import check_condition
+from torchrl_core.objectives.diffusion_schedule import DiffusionScheduleConfig
 
 __all__ = ["DiffusionChunkActor", "MeanFlowChunkActor"]
 

@@ -17,11 +17,13 @@ Stage III (the backbone keeps its own action loss; CORE only adds to its conditi
 - :class:`DiffusionChunkLoss`: DDPM noise prediction on action chunks (DP3-style).
 - :class:`MeanFlowLoss`: the MeanFlow average-velocity identity (MP1-style, one-step sampling),
   with MP1's optional dispersive regulariser.
+- :class:`DiffusionScheduleConfig`: the noise schedule the diffusion loss and its actor share.
 """
 
 from __future__ import annotations
 
 from torchrl_core.objectives.diffusion_chunk import DiffusionChunkLoss
+from torchrl_core.objectives.diffusion_schedule import DiffusionScheduleConfig
 from torchrl_core.objectives.meanflow import MeanFlowLoss
 from torchrl_core.objectives.outcome_representation import OutcomeRepresentationLoss
 from torchrl_core.objectives.terminal_classification import TerminalClassificationLoss
@@ -29,6 +31,7 @@ from torchrl_core.objectives.terminal_nce import TerminalNCELoss
 from torchrl_core.objectives.time_to_goal import TimeToGoalLoss
 
 __all__ = [
+    "DiffusionScheduleConfig",
     "OutcomeRepresentationLoss",
     "TerminalClassificationLoss",
     "TerminalNCELoss",

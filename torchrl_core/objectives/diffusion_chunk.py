@@ -12,7 +12,6 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from torchrl_core._chunk import (
-    DiffusionScheduleConfig,
     check_chunk,
     check_condition,
     check_pad_mask,
@@ -21,6 +20,7 @@ from torchrl_core._chunk import (
 )
 from torchrl_core._validation import check_int
 from torchrl_core.objectives._base import _check_reduction, _OutcomeLoss
+from torchrl_core.objectives.diffusion_schedule import DiffusionScheduleConfig
 
 __all__ = ["DiffusionChunkLoss"]
 
