@@ -1,4 +1,5 @@
-"""Tests of torchrl_core.modules: backbones, outcome encoder, heads, configs, checkpoints."""
+"""The Stage-I networks: point-cloud and state backbones, the outcome encoder f_phi, its heads,
+presets, configs and checkpoints."""
 
 from __future__ import annotations
 
@@ -306,35 +307,3 @@ def test_fingerprint():
     with torch.no_grad():
         enc.backbone.point_mlp[0].weight[0, 0] += 1e-3
     assert encoder_fingerprint(enc) != fp
-
-
-@pytest.mark.parametrize("kernel_size", [1, 3, 5])
-@pytest.mark.parametrize("length", [1, 2, 3, 4, 6])
-def test_same_conv1d_matches_conv1d(kernel_size, length):
-    # the UNet's matmul path for short CPU inputs is the same convolution as nn.Conv1d: values,
-    # input/weight gradients and the forward-mode JVP that MeanFlow takes through the net
-    from torchrl_core.modules.unet1d import _SameConv1d
-
-    torch.manual_seed(0)
-    conv = _SameConv1d(6, 5, kernel_size)
-    ref = torch.nn.Conv1d(6, 5, kernel_size, padding=kernel_size // 2)
-    ref.load_state_dict(conv.state_dict())
-    x = torch.randn(3, 6, length, requires_grad=True)
-    out, expected = conv(x), ref(x)
-    assert out.shape == expected.shape
-    torch.testing.assert_close(out, expected, atol=1e-5, rtol=1e-5)
-    grads = torch.autograd.grad(out.square().sum(), [x, conv.weight, conv.bias])
-    ref_grads = torch.autograd.grad(expected.square().sum(), [x, ref.weight, ref.bias])
-    for g, r in zip(grads, ref_grads, strict=True):
-        torch.testing.assert_close(g, r, atol=1e-4, rtol=1e-4)
-    v = torch.randn_like(x)
-    _, tangent = torch.func.jvp(conv, (x.detach(),), (v,))
-    _, ref_tangent = torch.func.jvp(ref, (x.detach(),), (v,))
-    torch.testing.assert_close(tangent, ref_tangent, atol=1e-5, rtol=1e-5)
-
-
-def test_same_conv1d_refuses_even_kernel():
-    from torchrl_core.modules.unet1d import _SameConv1d
-
-    with pytest.raises(ValueError, match="odd"):
-        _SameConv1d(4, 4, 4)

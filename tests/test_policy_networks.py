@@ -16,6 +16,7 @@ from torchrl_core.modules import (
     ObsActionNormalizer,
     RangeNormalizer,
 )
+from torchrl_core.modules.unet1d import _SameConv1d
 
 SMALL = (16, 32, 64)
 
@@ -327,3 +328,31 @@ def test_obs_action_normalizer() -> None:
     torch.testing.assert_close(fresh.normalize(td)["agent_pos"], out["agent_pos"])
     with pytest.raises(KeyError, match="no normaliser"):
         fresh["point_cloud"]
+
+
+@pytest.mark.parametrize("kernel_size", [1, 3, 5])
+@pytest.mark.parametrize("length", [1, 2, 3, 4, 6])
+def test_same_conv1d_matches_conv1d(kernel_size, length):
+    # the UNet's matmul path for short CPU inputs is the same convolution as nn.Conv1d: values,
+    # input/weight gradients and the forward-mode JVP that MeanFlow takes through the net
+    torch.manual_seed(0)
+    conv = _SameConv1d(6, 5, kernel_size)
+    ref = torch.nn.Conv1d(6, 5, kernel_size, padding=kernel_size // 2)
+    ref.load_state_dict(conv.state_dict())
+    x = torch.randn(3, 6, length, requires_grad=True)
+    out, expected = conv(x), ref(x)
+    assert out.shape == expected.shape
+    torch.testing.assert_close(out, expected, atol=1e-5, rtol=1e-5)
+    grads = torch.autograd.grad(out.square().sum(), [x, conv.weight, conv.bias])
+    ref_grads = torch.autograd.grad(expected.square().sum(), [x, ref.weight, ref.bias])
+    for g, r in zip(grads, ref_grads, strict=True):
+        torch.testing.assert_close(g, r, atol=1e-4, rtol=1e-4)
+    v = torch.randn_like(x)
+    _, tangent = torch.func.jvp(conv, (x.detach(),), (v,))
+    _, ref_tangent = torch.func.jvp(ref, (x.detach(),), (v,))
+    torch.testing.assert_close(tangent, ref_tangent, atol=1e-5, rtol=1e-5)
+
+
+def test_same_conv1d_refuses_even_kernel():
+    with pytest.raises(ValueError, match="odd"):
+        _SameConv1d(4, 4, 4)
