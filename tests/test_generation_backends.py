@@ -112,8 +112,11 @@ def test_bad_input_names_the_accepted_values(tmp_path, capsys):
     assert check_generation_backend("processes", 1) == "processes"
     with pytest.raises(ValueError, match=r"accepted values: \['serial', 'processes', 'ray'\]"):
         generate_demos(SPEC, backend="dask", progress=False)
-    for workers in (0, -2, 1.5, True):
-        with pytest.raises(ValueError, match="workers must be a positive integer"):
+    for workers in (0, -2):
+        with pytest.raises(ValueError, match="workers must be an integer >= 1"):
+            generate_demos(SPEC, workers=workers, progress=False)
+    for workers in (1.5, True):
+        with pytest.raises(TypeError, match="workers must be an integer"):
             generate_demos(SPEC, workers=workers, progress=False)
     with pytest.raises(ValueError, match="serial generation backend runs in this process"):
         generate_demos(SPEC, backend="serial", workers=2, progress=False)

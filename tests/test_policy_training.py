@@ -132,7 +132,7 @@ def test_training_config_needs_encoder_and_prototypes(stage12, tmp_path):
         _cfg(stage12, tmp_path, encoder=None)
     with pytest.raises(ValueError, match="needs goal prototypes"):
         _cfg(stage12, tmp_path, prototypes=None)
-    with pytest.raises(ValueError, match="eval_episodes must be a positive integer"):
+    with pytest.raises(ValueError, match="eval_episodes must be an integer >= 1"):
         _cfg(stage12, tmp_path, eval_episodes=0)
 
 

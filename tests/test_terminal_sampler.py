@@ -168,5 +168,5 @@ def test_bad_input():
         build_outcome_frames([toy_dataset([5])], "point_cloud")
     with pytest.raises(ValueError, match="Unknown negative source"):
         _sampler([toy_dataset([9])], num_negatives=2, negative_mix={"videos": 1.0})
-    with pytest.raises(ValueError, match="positive integer"):
+    with pytest.raises(ValueError, match=r"window \(w\) must be an integer >= 1"):
         build_outcome_frames([toy_dataset([5])], "state", window=0)

@@ -34,6 +34,7 @@ from torchrl import torchrl_logger
 
 from torchrl_core._io import atomic_torch_save, verify_or_warn
 from torchrl_core._validation import (
+    check_int,
     check_tensor,
 )
 from torchrl_core.modules.outcome import encoder_fingerprint
@@ -144,9 +145,7 @@ def _check_embeddings(embeddings: Any) -> torch.Tensor:
 
 
 def _check_int(name: str, value: Any, minimum: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}.")
-    return value
+    return check_int(value, name, minimum=minimum)
 
 
 def _normalise(v: torch.Tensor, what: str) -> torch.Tensor:

@@ -26,6 +26,7 @@ existed load with a logged warning.
 from __future__ import annotations
 
 import hashlib
+import importlib.metadata
 import json
 import os
 import shutil
@@ -41,6 +42,7 @@ from torchrl.data.datasets.common import BaseDatasetExperienceReplay
 from torchrl.data.replay_buffers import ImmutableDatasetWriter, Sampler, TensorStorage
 from torchrl.envs.transforms import Transform
 
+import torchrl_core
 from torchrl_core._io import (
     IntegrityError,
     _warn_unverified,
@@ -611,3 +613,14 @@ def _episode_bounds(episode_ids: torch.Tensor) -> tuple[list[int], list[int]]:
     _, counts = torch.unique_consecutive(episode_ids, return_counts=True)
     starts = torch.cumsum(counts, 0) - counts
     return starts.tolist(), counts.tolist()
+
+
+def package_versions() -> dict[str, str]:
+    """The versions of the packages that made a dataset, recorded in its metadata."""
+    out = {"torchrl_core": torchrl_core.__version__}
+    for pkg in ("torch", "torchrl", "tensordict", "metaworld", "mujoco"):
+        try:
+            out[pkg] = importlib.metadata.version(pkg)
+        except importlib.metadata.PackageNotFoundError:
+            out[pkg] = "unknown"
+    return out

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from torchrl_core.data.dataset import _episode_bounds, write_demo_dataset
+from torchrl_core.data.dataset import _episode_bounds, package_versions, write_demo_dataset
 from torchrl_core.tasks import resolve_task_name, task_id
 
 __all__ = ["LEROBOT_VERSIONS", "load_lerobot_episodes", "write_action_free_dataset"]
@@ -353,7 +353,6 @@ def write_action_free_dataset(
 
     data = torch.cat(rows)
     starts, lengths = _episode_bounds(data["episode"])
-    from torchrl_core.data.generation import _versions  # the same record as generated datasets
 
     metadata = {
         "task": name,
@@ -377,7 +376,7 @@ def write_action_free_dataset(
         "success_labels": "per_observation" if success_key else "kind",
         "observations_cut_after_success": cut,
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "versions": _versions(),
+        "versions": package_versions(),
         "seconds": round(time.perf_counter() - start, 2),
     }
     return write_demo_dataset(path, data, metadata, overwrite=overwrite)

@@ -20,7 +20,6 @@ in seed order, so the kept episodes are bitwise the ones the serial backend keep
 
 from __future__ import annotations
 
-import importlib.metadata
 import json
 import math
 import multiprocessing as mp
@@ -39,11 +38,12 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl import torchrl_logger
 from tqdm.auto import tqdm
 
-import torchrl_core
 from torchrl_core._ray import _import_ray
+from torchrl_core._validation import check_int
 from torchrl_core.data.dataset import (
     DEMO_KINDS,
     _episode_bounds,
+    package_versions,
     read_metadata,
     verify_demo_dataset,
     write_demo_dataset,
@@ -114,8 +114,7 @@ def check_generation_backend(backend: str | None, workers: int) -> str:
         ...
         ValueError: the serial generation backend runs in this process (workers=1), got workers=2; use backend='processes' or 'ray' for more workers.
     """
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be a positive integer (>= 1), got {workers!r}.")
+    check_int(workers, "workers", minimum=1)
     if backend is None:
         return "serial" if workers == 1 else "processes"
     if backend not in GENERATION_BACKENDS:
@@ -373,8 +372,7 @@ def generate_demos(
         ValueError: unknown generation backend 'threads'; accepted values: ['serial', 'processes', 'ray'].
     """
     backend = check_generation_backend(backend, workers)
-    if isinstance(max_retries, bool) or not isinstance(max_retries, int) or max_retries < 0:
-        raise ValueError(f"max_retries must be an integer >= 0, got {max_retries!r}.")
+    check_int(max_retries, "max_retries", minimum=0)
     start = time.perf_counter()
     restarts: list[dict[str, Any]] = []
     kept: list[TensorDictBase] = []
@@ -568,16 +566,6 @@ def _generate_ray(
             ray.kill(actor, no_restart=True)
 
 
-def _versions() -> dict[str, str]:
-    out = {"torchrl_core": torchrl_core.__version__}
-    for pkg in ("torch", "torchrl", "tensordict", "metaworld", "mujoco"):
-        try:
-            out[pkg] = importlib.metadata.version(pkg)
-        except importlib.metadata.PackageNotFoundError:
-            out[pkg] = "unknown"
-    return out
-
-
 def generate_demo_dataset(
     spec: DemoSpec,
     path: str | os.PathLike,
@@ -641,7 +629,7 @@ def generate_demo_dataset(
         "terminate_on_success": spec.kind != "failed",
         "has_actions": spec.kind == "robot",
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "versions": _versions(),
+        "versions": package_versions(),
         **info,
     }
     torchrl_logger.info(

@@ -124,13 +124,10 @@ def build_outcome_frames(
         >>> frames["ttg_valid"].squeeze(-1).tolist() == [True] * 5 + [False] * 5
         True
     """
-    if isinstance(window, bool) or not isinstance(window, int) or window < 1:
-        raise ValueError(f"window (w) must be a positive integer, got {window!r}.")
+    check_int(window, "window (w)", minimum=1)
     datasets = _check_datasets(datasets)
-    if num_points is not None and (
-        isinstance(num_points, bool) or not isinstance(num_points, int) or num_points < 1
-    ):
-        raise ValueError(f"num_points must be a positive integer, got {num_points!r}.")
+    if num_points is not None:
+        check_int(num_points, "num_points", minimum=1)
     check_nested_key(obs_key, "obs_key", owner="build_outcome_frames")
     chunks = []
     uid = 0

@@ -25,6 +25,7 @@ from torch import nn
 from torchrl.modules import MLP
 
 from torchrl_core._io import atomic_torch_save, verify_or_warn
+from torchrl_core._validation import check_int
 from torchrl_core.modules.encoders import PointNetEncoder, StateEncoder
 from torchrl_core.modules.normalization import RangeNormalizer
 
@@ -209,8 +210,7 @@ class OutcomeHeads(nn.Module):
 
 
 def _positive(name: str, value: Any) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-        raise ValueError(f"{name} must be a positive int, got {value!r}.")
+    check_int(value, name, minimum=1)
 
 
 @dataclass(frozen=True)

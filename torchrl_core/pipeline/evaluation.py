@@ -45,6 +45,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
 from torchrl_core._ray import _import_ray
+from torchrl_core._validation import check_int
 
 __all__ = [
     "EVAL_BACKENDS",
@@ -145,8 +146,7 @@ def _reason(err: BaseException) -> str:
 
 
 def _check_retries(max_retries: int) -> None:
-    if isinstance(max_retries, bool) or not isinstance(max_retries, int) or max_retries < 0:
-        raise ValueError(f"max_retries must be an integer >= 0, got {max_retries!r}.")
+    check_int(max_retries, "max_retries", minimum=0)
 
 
 class _RoundRunner:
@@ -338,8 +338,7 @@ def _merge(
 
 
 def _check_common(episodes: int, exploration: str) -> None:
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes must be a positive integer, got {episodes!r}.")
+    check_int(episodes, "episodes", minimum=1)
     if exploration not in _EXPLORATION:
         raise ValueError(
             f"unknown exploration {exploration!r}; accepted values: {list(_EXPLORATION)}."
@@ -519,8 +518,7 @@ def evaluate_policy_ray(
     """
     _check_common(episodes, exploration)
     _check_retries(max_retries)
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be a positive integer, got {workers!r}.")
+    check_int(workers, "workers", minimum=1)
     ray = _import_ray()
     if not ray.is_initialized():
         ray.init(
@@ -636,10 +634,8 @@ def check_eval_backend(backend: str, workers: int | None, num_envs: int) -> int:
         raise ValueError(
             f"unknown evaluation backend {backend!r}; accepted values: {list(EVAL_BACKENDS)}."
         )
-    if workers is not None and (
-        isinstance(workers, bool) or not isinstance(workers, int) or workers < 1
-    ):
-        raise ValueError(f"workers must be a positive integer, got {workers!r}.")
+    if workers is not None:
+        check_int(workers, "workers", minimum=1)
     if backend == "serial":
         if workers not in (None, 1):
             raise ValueError(

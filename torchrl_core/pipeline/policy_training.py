@@ -67,8 +67,10 @@ from torchrl_core.pipeline.evaluation import (
 )
 from torchrl_core.pipeline.policy_env import make_chunk_actor, make_policy_env
 from torchrl_core.policies.config import PolicyConfig, build_policy, check_positive_int
+from torchrl_core.prototypes import GoalPrototypeBank
 from torchrl_core.tasks import TASK_INSTRUCTIONS, resolve_task_name, task_id
 from torchrl_core.transforms import GoalPrototypeTransform, OutcomeEmbeddingTransform
+from torchrl_core.transforms.text_goal import embed_texts
 
 __all__ = [
     "POLICY_FORMAT",
@@ -453,8 +455,6 @@ def _goal_table(
     if source is None:
         return None
     if source == "text":
-        from torchrl_core.transforms.text_goal import embed_texts
-
         vectors = embed_texts([TASK_INSTRUCTIONS[t] for t in tasks])
         return {task_id(t): v for t, v in zip(tasks, vectors, strict=True)}
     if source == "random":
@@ -462,8 +462,6 @@ def _goal_table(
         return {task_id(t): torch.zeros(cfg.policy.z_goal_dim) for t in tasks}
     if source == "random_task":
         return random_task_goals(tasks, cfg.policy.z_goal_dim, seed=cfg.seed)
-    from torchrl_core.prototypes import GoalPrototypeBank
-
     bank = GoalPrototypeBank.load(cfg.prototypes, encoder=encoder)
     missing = [t for t in tasks if t not in bank]
     if missing:

@@ -38,6 +38,7 @@ from typing import Any
 
 from torch import nn
 
+from torchrl_core._validation import check_int
 from torchrl_core.modules import (
     UNET_PRESETS,
     ChunkObservationEncoder,
@@ -292,9 +293,8 @@ class PolicyConfig:
 
 
 def check_positive_int(name: str, value: Any) -> None:
-    """Raises a ValueError naming ``name`` unless ``value`` is an int >= 1 (bools refused)."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+    """A TypeError (not an integer, or a bool) or ValueError (< 1) naming ``name``."""
+    check_int(value, name, minimum=1)
 
 
 def _choice(name: str, value: Any, accepted: tuple[str, ...]) -> None:
