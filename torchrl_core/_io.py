@@ -47,9 +47,9 @@ import struct
 import tempfile
 import time
 import zipfile
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import torch
 from torchrl import torchrl_logger
@@ -60,6 +60,8 @@ __all__ = [
     "STALE_TEMP_SECONDS",
     "IntegrityError",
     "atomic_torch_save",
+    "atomic_write",
+    "atomic_write_bytes",
     "atomic_write_text",
     "check_format",
     "exchange_paths",
@@ -314,23 +316,13 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike, *, checksum: bool = Tru
         >>> os.listdir(os.path.dirname(path))  # no temporary left behind
         ['checkpoint.pt']
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_temporaries(path.parent, f".{path.name}.*.tmp")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w+b") as f:
-            torch.save(obj, f)
-            if checksum:
-                _append_checksum(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    fsync_dir(path.parent)
-    return path
+
+    def write(f: BinaryIO) -> None:
+        torch.save(obj, f)
+        if checksum:
+            _append_checksum(f)
+
+    return atomic_write(path, write)
 
 
 def _mentions_checksum(f: Any) -> bool:
@@ -608,13 +600,34 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
         >>> open(path).read()
         '{"ok": true}'
     """
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Writes ``data`` to ``path`` atomically (:func:`atomic_write`)."""
+    return atomic_write(path, lambda f: f.write(data))
+
+
+def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], Any]) -> Path:
+    """The one atomic writer of the package: ``write(f)`` fills a temporary file beside
+    ``path`` (opened ``w+b``, so a writer may read back what it wrote), which is fsynced and
+    renamed into place with :func:`os.replace`; the folder is fsynced after. A reader sees the
+    old file or the new one, never half of one; a failed ``write`` leaves no temporary behind.
+
+    Examples:
+        >>> import os, tempfile
+        >>> path = os.path.join(tempfile.mkdtemp(), "out", "data.bin")
+        >>> _ = atomic_write(path, lambda f: f.write(b"abc"))
+        >>> open(path, "rb").read(), os.listdir(os.path.dirname(path))
+        (b'abc', ['data.bin'])
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(path.parent, f".{path.name}.*.tmp")
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
+        with os.fdopen(fd, "w+b") as f:
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)

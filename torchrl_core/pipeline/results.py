@@ -30,12 +30,12 @@ import json
 import math
 import os
 import statistics
-import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from torchrl_core._io import atomic_write_bytes
 from torchrl_core.pipeline.study_statistics import comparison_table
 from torchrl_core.tasks import ALL_TASKS, TASK_GROUPS, resolve_task_name, task_group
 
@@ -762,23 +762,6 @@ def markdown_tables(
 # ---------------------------------------------------------------------------------------------
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> Path:
-    """Writes to a temporary file beside ``path``, fsyncs, then renames it into place, so a
-    crash never leaves a half-written report behind."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
 def _curve(cells: list[CellResult]) -> dict[int, tuple[float, float]]:
     """step -> (mean, std) over the cells (seeds) evaluated at that step."""
     by_step: dict[int, list[float]] = {}
@@ -887,7 +870,7 @@ def plot_training_curves(
     fig.tight_layout()
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=120)
-    return _atomic_write_bytes(Path(path), buffer.getvalue())
+    return atomic_write_bytes(Path(path), buffer.getvalue())
 
 
 def _panel_entries(summary: Mapping[str, Any]) -> list[tuple[str, str, dict[str, Any]]]:
@@ -978,7 +961,7 @@ def plot_final_success(
     fig.tight_layout(rect=rect)
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=120)
-    return _atomic_write_bytes(Path(path), buffer.getvalue())
+    return atomic_write_bytes(Path(path), buffer.getvalue())
 
 
 def plot_success_sweep(
@@ -1048,7 +1031,7 @@ def plot_success_sweep(
     fig.tight_layout()
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=120)
-    return _atomic_write_bytes(Path(path), buffer.getvalue())
+    return atomic_write_bytes(Path(path), buffer.getvalue())
 
 
 def read_results(path: str | os.PathLike) -> tuple[list[CellResult], dict[str, Any]]:
@@ -1146,7 +1129,7 @@ def write_report(
     }
     if paper_reference is not None:
         results["paper_reference"] = json.loads(json.dumps(paper_reference))
-    results_path = _atomic_write_bytes(
+    results_path = atomic_write_bytes(
         out / "results.json", (json.dumps(results, indent=1) + "\n").encode()
     )
     plot_path = plot_training_curves(cell_list, out / "training_curves.png")
@@ -1225,7 +1208,7 @@ def write_report(
     ]
     if extra_markdown:
         parts.append(extra_markdown.rstrip() + "\n")
-    report_path = _atomic_write_bytes(out / "report.md", "\n".join(parts).encode())
+    report_path = atomic_write_bytes(out / "report.md", "\n".join(parts).encode())
     return {
         "results": results_path,
         "report": report_path,
