@@ -84,8 +84,8 @@ def test_mixed_action_free_source(tmp_path):
 
 def test_demo_count_sweep_section(tmp_path):
     """A study whose settings differ only in a demo count gets a Figure-5 plot and table."""
-    from torchrl_core.pipeline.results import CellResult
-    from torchrl_core.pipeline.study import _Runner, _sweep_section
+    from torchrl_core.pipeline.results import CellResult, sweep_section
+    from torchrl_core.pipeline.study import _Runner, _sweep_points
 
     rows = [
         {
@@ -102,7 +102,7 @@ def test_demo_count_sweep_section(tmp_path):
         n = cell.setting.demos["action_free"]
         final = {"successes": n if cell.method == "mp1+core" else 1, "episodes": 10}
         by_cell.append((cell, [CellResult("reach", cell.report_method(3), 0, final=final)]))
-    text = _sweep_section(runner, by_cell, tmp_path)
+    text = sweep_section(*_sweep_points(runner, by_cell), tmp_path)
     assert "![success vs action-free demos per task](sweep.png)" in text
     assert "| mp1+core | 20.0 | 40.0 | 80.0 |" in text
     assert "| mp1 | — | 10.0 | — |" in text  # measured at one setting: a dashed baseline
@@ -111,7 +111,7 @@ def test_demo_count_sweep_section(tmp_path):
     other = [{"name": k, "demos": {"action_free_demonstrator": k}} for k in ("expert", "perturbed")]
     other.append({"name": "third", "demos": {"action_free_demonstrator": "stopped"}})
     runner = _Runner(StudyConfig(**(TINY | {"settings": other})), tmp_path, progress=False)
-    assert _sweep_section(runner, by_cell, tmp_path / "none") == ""
+    assert sweep_section(*_sweep_points(runner, by_cell), tmp_path / "none") == ""
 
 
 def test_shipped_configs_load_and_expand():

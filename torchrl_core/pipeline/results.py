@@ -29,11 +29,14 @@ import io
 import json
 import math
 import os
+import platform
 import statistics
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import torch
 
 from torchrl_core._io import atomic_write_bytes
 from torchrl_core.pipeline.study_statistics import comparison_table
@@ -1215,3 +1218,83 @@ def write_report(
         "plot": plot_path,
         "final_plot": bars_path,
     }
+
+
+# ---------------------------------------------------------------------------------------------
+# Study report sections
+# ---------------------------------------------------------------------------------------------
+
+
+def report_header(
+    description: str,
+    cells_line: str,
+    *,
+    device: str,
+    seconds: dict[str, float],
+    wall: float,
+    untimed: int = 0,
+) -> str:
+    """The top of a study report: what ran (``cells_line``), on which machine, and for how long."""
+    lines = [
+        f"{description}",
+        "",
+        cells_line,
+        f"- machine: {platform.machine()}, {torch.get_num_threads()} torch threads, "
+        f"{platform.python_implementation()} {platform.python_version()}, torch {torch.__version__}, "
+        f"device {device}",
+        f"- wall time of this invocation: {wall:.0f} s (cells already finished are read, not rerun)",
+        "- time by stage over the cells' own runs (s): "
+        + (", ".join(f"{k} {v:.0f}" for k, v in seconds.items()) or "none recorded")
+        + (f" ({untimed} of the cells kept no stage times)" if untimed else ""),
+    ]
+    return "\n".join(lines)
+
+
+def faults_section(faults: dict[str, Any]) -> str:
+    """The report's account of the env faults met in the final evaluations (none: one line)."""
+    if not faults:
+        return "\n- evaluation faults: none (every episode of every cell ran to its end)"
+    lines = ["", "", "### Evaluation faults", ""]
+    lines.append(
+        "Env or worker faults met during the final evaluations. A retried round was re-run "
+        "from its seeds after the env was restarted (same episodes); a recorded one counts its "
+        "episodes as failures, in the denominator."
+    )
+    lines += ["", "| cell | task | round | outcome | reason |", "|---|---|---|---|---|"]
+    for folder, tasks in faults.items():
+        for task, record in tasks.items():
+            for fault in record.get("faults", []):
+                reason = str(fault.get("reason", "")).replace("|", "/").replace("\n", " ")[:160]
+                lines.append(
+                    f"| {folder} | {task} | {fault.get('round', '')} | "
+                    f"{fault.get('outcome', '')} | {reason} |"
+                )
+    return "\n".join(lines)
+
+
+def sweep_section(
+    key: str | None,
+    points: dict[str, dict[float, tuple[float, float, float]]],
+    report_dir: Path,
+) -> str:
+    """Figure 5: success vs the swept demo count ``key`` (plot + table) from ``points``
+    (method -> {count: (mean, low, high)}); empty when nothing is swept."""
+    if key is None or not points:
+        return ""
+    series = {m: [(x, *v) for x, v in p.items()] for m, p in points.items() if len(p) > 1}
+    baselines = {  # methods measured at one setting only (e.g. the backbone alone)
+        f"{m} (at {key}={x:g})": v for m, p in points.items() if len(p) == 1 for x, v in p.items()
+    }
+    if not series:
+        return ""
+    label = key.replace("_", "-") + " demos per task"
+    plot = plot_success_sweep(series, report_dir / "sweep.png", xlabel=label, baselines=baselines)
+    xs = sorted({x for p in points.values() for x in p})
+    lines = ["", "", f"### Success vs {label}", "", f"![success vs {label}]({plot.name})", ""]
+    lines += ["| method | " + " | ".join(f"{x:g}" for x in xs) + " |"]
+    lines += ["|---|" + "---|" * len(xs)]
+    for m, p in points.items():
+        row = [f"{100 * p[x][0]:.1f}" if x in p else "—" for x in xs]
+        lines.append(f"| {m} | " + " | ".join(row) + " |")
+    lines += ["", "Final-checkpoint success (%), average over the study's tasks."]
+    return "\n".join(lines)

@@ -59,7 +59,14 @@ from torchrl_core.pipeline.outcome_training import (
     train_outcome_encoder,
 )
 from torchrl_core.pipeline.policy_training import PolicyTrainingConfig, load_policy, train_policy
-from torchrl_core.pipeline.results import CellResult, plot_success_sweep, summarise, write_report
+from torchrl_core.pipeline.results import (
+    CellResult,
+    faults_section,
+    report_header,
+    summarise,
+    sweep_section,
+    write_report,
+)
 from torchrl_core.policies.config import BACKBONE_NAMES, GOAL_METHODS, PolicyConfig
 from torchrl_core.tasks import TASK_GROUPS, resolve_task_name
 
@@ -905,11 +912,17 @@ def run_study(
         report_dir,
         title=f"Study {cfg.name!r}",
         paper_reference=cfg.paper_reference,
-        extra_markdown=_report_header(
-            cfg, len(todo), len(cells), seconds, time.perf_counter() - start, untimed
+        extra_markdown=report_header(
+            cfg.description,
+            f"- cells: {len(todo)} of {len(cells)}; tasks: {', '.join(cfg.tasks)}; methods: "
+            f"{', '.join(cfg.methods)}; seeds: {cfg.seeds}; observation: {cfg.obs}",
+            device=cfg.device,
+            seconds=seconds,
+            wall=time.perf_counter() - start,
+            untimed=untimed,
         )
-        + _faults_section(faults)
-        + _sweep_section(runner, by_cell, report_dir),
+        + faults_section(faults)
+        + sweep_section(*_sweep_points(runner, by_cell), report_dir),
         comparisons=_setting_comparisons(cfg, results),
     )
     torchrl_logger.info(f"study {cfg.name}: {len(todo)}/{len(cells)} cells -> {report['report']}")
@@ -1010,14 +1023,14 @@ def _demo_sweep(runner: _Runner) -> str | None:
     return key if numeric else None
 
 
-def _sweep_section(
-    runner: _Runner, by_cell: list[tuple[StudyCell, list[CellResult]]], report_dir: Path
-) -> str:
-    """Figure 5: success vs the swept demo count (plot + table); empty when nothing is swept."""
-
+def _sweep_points(
+    runner: _Runner, by_cell: list[tuple[StudyCell, list[CellResult]]]
+) -> tuple[str | None, dict[str, dict[float, tuple[float, float, float]]]]:
+    """Figure 5's data: the swept demo count and, per method, ``{count: (mean, low, high)}`` of
+    the final-checkpoint success averaged over the tasks (nothing when nothing is swept)."""
     key = _demo_sweep(runner)
     if key is None or not by_cell:
-        return ""
+        return None, {}
     points: dict[str, dict[float, tuple[float, float, float]]] = {}
     for cell, cells in by_cell:
         x = runner.demo_settings(cell.setting)[key]
@@ -1027,68 +1040,4 @@ def _sweep_section(
             entry["ci_low"],
             entry["ci_high"],
         )
-    series = {m: [(x, *v) for x, v in p.items()] for m, p in points.items() if len(p) > 1}
-    baselines = {  # methods measured at one setting only (e.g. the backbone alone)
-        f"{m} (at {key}={x:g})": v for m, p in points.items() if len(p) == 1 for x, v in p.items()
-    }
-    if not series:
-        return ""
-    label = key.replace("_", "-") + " demos per task"
-    plot = plot_success_sweep(series, report_dir / "sweep.png", xlabel=label, baselines=baselines)
-    xs = sorted({x for p in points.values() for x in p})
-    lines = ["", "", f"### Success vs {label}", "", f"![success vs {label}]({plot.name})", ""]
-    lines += ["| method | " + " | ".join(f"{x:g}" for x in xs) + " |"]
-    lines += ["|---|" + "---|" * len(xs)]
-    for m, p in points.items():
-        row = [f"{100 * p[x][0]:.1f}" if x in p else "—" for x in xs]
-        lines.append(f"| {m} | " + " | ".join(row) + " |")
-    lines += ["", "Final-checkpoint success (%), average over the study's tasks."]
-    return "\n".join(lines)
-
-
-def _faults_section(faults: dict[str, Any]) -> str:
-    """The report's account of the env faults met in the final evaluations (none: one line)."""
-    if not faults:
-        return "\n- evaluation faults: none (every episode of every cell ran to its end)"
-    lines = ["", "", "### Evaluation faults", ""]
-    lines.append(
-        "Env or worker faults met during the final evaluations. A retried round was re-run "
-        "from its seeds after the env was restarted (same episodes); a recorded one counts its "
-        "episodes as failures, in the denominator."
-    )
-    lines += ["", "| cell | task | round | outcome | reason |", "|---|---|---|---|---|"]
-    for folder, tasks in faults.items():
-        for task, record in tasks.items():
-            for fault in record.get("faults", []):
-                reason = str(fault.get("reason", "")).replace("|", "/").replace("\n", " ")[:160]
-                lines.append(
-                    f"| {folder} | {task} | {fault.get('round', '')} | "
-                    f"{fault.get('outcome', '')} | {reason} |"
-                )
-    return "\n".join(lines)
-
-
-def _report_header(
-    cfg: StudyConfig,
-    done: int,
-    total: int,
-    seconds: dict[str, float],
-    wall: float,
-    untimed: int = 0,
-) -> str:
-    import platform
-
-    lines = [
-        f"{cfg.description}",
-        "",
-        f"- cells: {done} of {total}; tasks: {', '.join(cfg.tasks)}; methods: "
-        f"{', '.join(cfg.methods)}; seeds: {cfg.seeds}; observation: {cfg.obs}",
-        f"- machine: {platform.machine()}, {torch.get_num_threads()} torch threads, "
-        f"{platform.python_implementation()} {platform.python_version()}, torch {torch.__version__}, "
-        f"device {cfg.device}",
-        f"- wall time of this invocation: {wall:.0f} s (cells already finished are read, not rerun)",
-        "- time by stage over the cells' own runs (s): "
-        + (", ".join(f"{k} {v:.0f}" for k, v in seconds.items()) or "none recorded")
-        + (f" ({untimed} of the cells kept no stage times)" if untimed else ""),
-    ]
-    return "\n".join(lines)
+    return key, points
