@@ -8,6 +8,7 @@ The names below load on first use (PEP 562): reading results (``pipeline.results
 from __future__ import annotations
 
 import importlib
+import importlib.util
 from typing import Any
 
 #: public name -> the module that defines it
@@ -75,6 +76,8 @@ __all__ = sorted(_EXPORTS)
 def __getattr__(name: str) -> Any:
     module = _EXPORTS.get(name)
     if module is None:
+        if importlib.util.find_spec(f"{__name__}.{name}") is not None:  # a submodule
+            return importlib.import_module(f"{__name__}.{name}")
         raise AttributeError(f"module 'torchrl_core.pipeline' has no attribute {name!r}")
     value = getattr(importlib.import_module(module), name)
     globals()[name] = value  # later lookups skip __getattr__

@@ -239,6 +239,22 @@ def build_prototype_bank(
     Raises:
         ValueError: an unknown method or bad settings, no action-free dataset (for a
             requested task), or a task without a successful terminal observation.
+
+    Examples:
+        >>> import shutil, tempfile
+        >>> import numpy as np
+        >>> from torchrl_core.data import write_action_free_dataset
+        >>> from torchrl_core.modules import encoder_preset
+        >>> rng = np.random.default_rng(0)
+        >>> root = tempfile.mkdtemp()
+        >>> _ = write_action_free_dataset(
+        ...     [{"state": rng.normal(size=(12, 18))} for _ in range(4)],
+        ...     root + "/drawer-open-v3/action_free", task="drawer-open", obs_keys=["state"])
+        >>> f_phi = encoder_preset("state", in_dim=18).build_encoder().eval()
+        >>> bank = build_prototype_bank(f_phi, root, obs_key="state", num_clusters=2, top_k=1)
+        >>> bank.tasks, bank["drawer-open"].shape, bank.metadata["tasks"]["drawer-open-v3"]["num_embeddings"]
+        (('drawer-open-v3',), torch.Size([64]), 20)
+        >>> shutil.rmtree(root)
     """
     if method not in PROTOTYPE_METHODS:
         raise ValueError(f"unknown method {method!r}; accepted values: {PROTOTYPE_METHODS}.")
