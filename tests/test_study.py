@@ -119,8 +119,9 @@ def test_shipped_configs_load_and_expand():
     assert sizes["quickstart"] == 3 * 3  # one policy per task and method
     assert sizes["cpu"] == 6 * 3  # 6 methods x 3 seeds, multi-task
     assert sizes["point_cloud_hard"] == 2 * 6  # 2 methods x 6 tasks, one policy per task
-    # 8 methods x 11 tasks x 3 seeds, and CORE from a random encoder on both backbones
-    assert sizes["headline_state"] == 8 * 11 * 3 + 2 * 11 * 3
+    # 8 methods x 10 tasks x 3 seeds, and CORE from a random encoder on both backbones
+    # the 10 tasks where MP1 alone scored within 10-80 % (seed 0), fixed before any goal method ran
+    assert sizes["headline_state"] == 8 * 10 * 3 + 2 * 10 * 3
     assert sizes["paper"] == 6 * 50 * 3  # one policy per task, as the paper
     assert not load_study_config("headline_state").task_identity
     cfg = load_study_config("ablation_losses")
