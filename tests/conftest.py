@@ -9,3 +9,59 @@ import os
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 if os.environ["MUJOCO_GL"] in ("osmesa", "egl"):
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+
+# ----------------------------------------------------------------------------- shared factories
+# The tiny runs many test files train: a few Stage-I steps and a one-epoch Stage-III policy on
+# state demos. A test states only what it changes (as keyword arguments).
+
+
+def tiny_stage1_config(demos, out, **changes):
+    """A Stage-I run of 10 steps of the state encoder on ``demos`` (no logger, no held-out)."""
+    from torchrl_core.pipeline import OutcomeTrainingConfig
+
+    base = dict(
+        data=[str(demos)],
+        out=str(out),
+        obs_key="state",
+        preset="state",
+        batch_size=8,
+        num_negatives=4,
+        max_steps=10,
+        eval_fraction=0.0,
+        logger="",
+    )
+    return OutcomeTrainingConfig(**(base | changes))
+
+
+def tiny_stage3_config(demos, out, *, backbone="dp3", goal="none", artefacts=None, **changes):
+    """A one-epoch Stage-III run of a small state policy (H 8, 4 executed) on ``demos``;
+    ``artefacts`` (``{"encoder": ..., "prototypes": ...}``) for the goal methods that need them."""
+    from torchrl_core.pipeline import PolicyTrainingConfig
+    from torchrl_core.policies import PolicyConfig
+
+    policy = PolicyConfig(
+        backbone=backbone,
+        goal=goal,
+        obs="state",
+        horizon=8,
+        n_action_steps=4,
+        overrides={"down_dims": (16, 32)},
+    )
+    base = dict(
+        data=[str(demos)],
+        out=str(out),
+        policy=policy,
+        epochs=1,
+        batch_size=16,
+        warmup_steps=1,
+        eval_every=0,
+        checkpoint_every=1,
+        logger="",
+    )
+    if artefacts is not None:
+        base |= {
+            "encoder": str(artefacts["encoder"]) if goal != "none" else None,
+            "prototypes": str(artefacts["prototypes"]),
+        }
+    return PolicyTrainingConfig(**(base | changes))

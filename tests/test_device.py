@@ -7,8 +7,11 @@ CPU.
 
 from __future__ import annotations
 
+import functools
+
 import pytest
 import torch
+from conftest import tiny_stage1_config, tiny_stage3_config
 from tensordict import TensorDict
 
 from torchrl_core.cli import main as cli_main
@@ -54,49 +57,15 @@ def stage12(tmp_path_factory):
     return {"demos": demos, "encoder": enc.encoder_path, "prototypes": root / "prototypes.pt"}
 
 
-def _stage1_cfg(demos, out, **kw):
-    base = dict(
-        data=[str(demos)],
-        out=str(out),
-        obs_key="state",
-        preset="state",
-        batch_size=8,
-        num_negatives=4,
-        max_steps=10,
-        checkpoint_every=5,
-        eval_fraction=0.0,
-        logger="",
-    )
-    return OutcomeTrainingConfig(**(base | kw))
+_stage1_cfg = functools.partial(tiny_stage1_config, checkpoint_every=5)
 
 
 def _stage3_cfg(stage12, out, goal="core", backbone="mp1", **kw):
-    policy = PolicyConfig(
-        backbone=backbone,
-        goal=goal,
-        obs="state",
-        horizon=8,
-        n_action_steps=4,
-        overrides={"down_dims": (16, 32)},
+    changes = dict(epochs=2, warmup_steps=2, eval_episodes=2, eval_envs=2, eval_max_steps=10)
+    changes |= dict(log_every=5)
+    return tiny_stage3_config(
+        stage12["demos"], out, backbone=backbone, goal=goal, artefacts=stage12, **(changes | kw)
     )
-    base = dict(
-        data=[str(stage12["demos"])],
-        out=str(out),
-        policy=policy,
-        encoder=str(stage12["encoder"]) if goal != "none" else None,
-        prototypes=str(stage12["prototypes"]),
-        epochs=2,
-        batch_size=16,
-        warmup_steps=2,
-        eval_every=0,
-        eval_episodes=2,
-        eval_envs=2,
-        eval_max_steps=10,
-        checkpoint_every=1,
-        log_every=5,
-        logger="",
-    )
-    return PolicyTrainingConfig(**(base | kw))
 
 
 def _tensors(obj):

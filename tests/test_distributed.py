@@ -51,10 +51,10 @@ from torchrl_core.pipeline.distributed import (
     TrainingStep,
     init_distributed,
     launched_by_torchrun,
-    make_study_executor,
     rank_seed,
     shard_bounds,
 )
+from torchrl_core.pipeline.study_executors import make_study_executor
 from torchrl_core.policies import PolicyConfig, build_policy
 
 WORLD = 2

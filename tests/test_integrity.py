@@ -12,6 +12,7 @@ Files written before checksums existed still load, with a logged warning.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import multiprocessing
@@ -25,6 +26,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import tiny_stage1_config, tiny_stage3_config
 from tensordict import TensorDict
 
 from torchrl_core import _io
@@ -48,11 +50,10 @@ from torchrl_core.data import (
 from torchrl_core.data import dataset as dataset_module
 from torchrl_core.data.dataset import DatasetIntegrityError, verify_demo_dataset
 from torchrl_core.modules import load_outcome_encoder
-from torchrl_core.pipeline import OutcomeTrainingConfig, train_outcome_encoder
+from torchrl_core.pipeline import train_outcome_encoder
 from torchrl_core.pipeline.goal_prototypes import build_prototype_bank
-from torchrl_core.pipeline.policy_training import PolicyTrainingConfig, load_policy, train_policy
+from torchrl_core.pipeline.policy_training import load_policy, train_policy
 from torchrl_core.pipeline.study import _read_cell_result
-from torchrl_core.policies import PolicyConfig
 from torchrl_core.prototypes import GoalPrototypeBank
 
 # spawn, not fork: a forked child of a process whose OpenMP pool has run (any earlier test with
@@ -106,43 +107,10 @@ def _record_byte(path: Path, name: str | None = None) -> int:
     return h + 30 + name_len + extra_len + info.file_size // 2
 
 
-def _stage1_cfg(demos: Path, out: Path, **kw) -> OutcomeTrainingConfig:
-    base = dict(
-        data=[str(demos)],
-        out=str(out),
-        obs_key="state",
-        preset="state",
-        batch_size=8,
-        num_negatives=4,
-        max_steps=4,
-        checkpoint_every=2,
-        eval_fraction=0.0,
-        logger="",
-    )
-    return OutcomeTrainingConfig(**(base | kw))
+_stage1_cfg = functools.partial(tiny_stage1_config, max_steps=4, checkpoint_every=2)
 
 
-def _stage3_cfg(demos: Path, out: Path, **kw) -> PolicyTrainingConfig:
-    policy = PolicyConfig(
-        backbone="dp3",
-        goal="none",
-        obs="state",
-        horizon=8,
-        n_action_steps=4,
-        overrides={"down_dims": (16, 32)},
-    )
-    base = dict(
-        data=[str(demos)],
-        out=str(out),
-        policy=policy,
-        epochs=1,
-        batch_size=16,
-        warmup_steps=1,
-        eval_every=0,
-        checkpoint_every=1,
-        logger="",
-    )
-    return PolicyTrainingConfig(**(base | kw))
+_stage3_cfg = tiny_stage3_config
 
 
 @pytest.fixture(scope="module")
@@ -479,7 +447,8 @@ def test_damaged_checkpoints_stop_a_resume(artefacts, tmp_path):
         run = _copy(artefacts["stage1" if stage == "Stage-I" else "stage3"], tmp_path / stage)
         checkpoint = run / "checkpoint.pt"
         _flip(checkpoint, _record_byte(checkpoint))
-        with pytest.raises(IntegrityError, match=f"{stage} checkpoint .* does not match") as err:
+        what = stage.replace("-", " ")  # the loop names the stage as its messages do
+        with pytest.raises(IntegrityError, match=f"{what} checkpoint .* does not match") as err:
             train(cfg(demos, run), resume=True, progress=False)
         assert str(checkpoint) in str(err.value) and "--overwrite" in str(err.value)
 

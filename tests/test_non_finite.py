@@ -3,8 +3,11 @@ non-finite loss stops the run (or, with ``on_non_finite="skip"``, skips that upd
 
 from __future__ import annotations
 
+import functools
+
 import pytest
 import torch
+from conftest import tiny_stage1_config, tiny_stage3_config
 
 from torchrl_core.data import (
     DemoDataset,
@@ -15,13 +18,10 @@ from torchrl_core.data import (
 )
 from torchrl_core.objectives import DiffusionChunkLoss, OutcomeRepresentationLoss
 from torchrl_core.pipeline import (
-    OutcomeTrainingConfig,
-    PolicyTrainingConfig,
     train_outcome_encoder,
     train_policy,
 )
 from torchrl_core.pipeline._finite import MAX_CONSECUTIVE_SKIPS, check_finite_frames
-from torchrl_core.policies import PolicyConfig
 
 
 @pytest.fixture(scope="module")
@@ -46,29 +46,10 @@ def _poison(dataset_path, frame: int = 7) -> None:
     write_demo_dataset(dataset_path, episodes, meta, overwrite=True)
 
 
-def _stage1(data, out, **kw):
-    return OutcomeTrainingConfig(
-        data=[str(data)],
-        out=str(out),
-        obs_key="state",
-        preset="state",
-        batch_size=8,
-        num_negatives=4,
-        max_steps=6,
-        eval_fraction=0.0,
-        logger="",
-        **kw,
-    )
+_stage1 = functools.partial(tiny_stage1_config, max_steps=6)
 
 
-def _stage3(data, out, **kw):
-    policy = PolicyConfig(
-        backbone="dp3", goal="none", obs="state", horizon=8, n_action_steps=4,
-        overrides={"down_dims": (16, 32)},
-    )  # fmt: skip
-    return PolicyTrainingConfig(
-        data=[str(data)], out=str(out), policy=policy, epochs=1, batch_size=16, logger="", **kw
-    )
+_stage3 = tiny_stage3_config
 
 
 def _nan_on_calls(monkeypatch, cls, calls):

@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import functools
 import json
 
 import pytest
 import torch
+from conftest import tiny_stage1_config
 
 from torchrl_core.cli import main as cli_main
 from torchrl_core.data import ObservationConfig, generate_task_datasets
 from torchrl_core.modules import load_outcome_encoder
-from torchrl_core.pipeline import OutcomeTrainingConfig, train_outcome_encoder
+from torchrl_core.pipeline import train_outcome_encoder
 
 
 @pytest.fixture(scope="module")
@@ -24,20 +26,17 @@ def demo_root(tmp_path_factory):
     return root
 
 
-def _cfg(root, out, **kw):
-    base = dict(
-        data=[str(root)],
-        out=str(out),
-        obs_key="state",
-        preset="state",
-        batch_size=16,
-        num_negatives=8,
-        max_steps=60,
-        log_every=10,
-        checkpoint_every=30,
-        eval_fraction=0.34,
-    )
-    return OutcomeTrainingConfig(**(base | kw))
+# the shared tiny run (conftest), larger: enough steps and held-out demos for the diagnostics
+_cfg = functools.partial(
+    tiny_stage1_config,
+    batch_size=16,
+    num_negatives=8,
+    max_steps=60,
+    log_every=10,
+    checkpoint_every=30,
+    eval_fraction=0.34,
+    logger="csv",
+)
 
 
 def test_train_writes_encoder_diagnostics_and_plot(demo_root, tmp_path):

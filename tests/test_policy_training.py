@@ -6,6 +6,7 @@ import json
 
 import pytest
 import torch
+from conftest import tiny_stage3_config
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -20,7 +21,6 @@ from torchrl_core.pipeline import (
 )
 from torchrl_core.pipeline.goal_prototypes import build_prototype_bank
 from torchrl_core.pipeline.policy_training import (
-    PolicyTrainingConfig,
     load_policy,
     train_policy,
 )
@@ -64,31 +64,11 @@ def stage12(tmp_path_factory):
 
 
 def _cfg(stage12, out, goal="core", backbone="mp1", **kw):
-    policy = PolicyConfig(
-        backbone=backbone,
-        goal=goal,
-        obs="state",
-        horizon=8,
-        n_action_steps=4,
-        overrides={"down_dims": (16, 32)},
+    changes = dict(epochs=2, warmup_steps=2, eval_every=2, eval_episodes=2, eval_envs=2)
+    changes |= dict(eval_max_steps=12, log_every=5, logger="csv")
+    return tiny_stage3_config(
+        stage12["demos"], out, backbone=backbone, goal=goal, artefacts=stage12, **(changes | kw)
     )
-    base = dict(
-        data=[str(stage12["demos"])],
-        out=str(out),
-        policy=policy,
-        encoder=str(stage12["encoder"]) if goal != "none" else None,
-        prototypes=str(stage12["prototypes"]),
-        epochs=2,
-        batch_size=16,
-        warmup_steps=2,
-        eval_every=2,
-        eval_episodes=2,
-        eval_envs=2,
-        eval_max_steps=12,
-        checkpoint_every=1,
-        log_every=5,
-    )
-    return PolicyTrainingConfig(**(base | kw))
 
 
 def test_ema_schedule_and_update():

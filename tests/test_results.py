@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 
 import matplotlib.image
@@ -21,6 +22,7 @@ from torchrl_core.pipeline.results import (
     wilson_interval,
     write_report,
 )
+from torchrl_core.tasks import task_group
 
 
 def _cell(task, method, seed, eval_successes, final_successes, episodes=10, final_episodes=100):
@@ -392,7 +394,7 @@ def test_failed_write_keeps_the_old_file(tmp_path, cells, monkeypatch):
     def broken_replace(src, dst):
         raise OSError("disk full")
 
-    monkeypatch.setattr(R.os, "replace", broken_replace)
+    monkeypatch.setattr(os, "replace", broken_replace)  # what every atomic write ends with
     with pytest.raises(OSError, match="disk full"):
         write_report(cells, tmp_path, title="second")
     assert paths["report"].read_bytes() == before
@@ -413,9 +415,9 @@ def _png_size(path) -> tuple[int, int]:
 def test_final_success_plot_has_a_panel_per_group_and_the_average(tmp_path, cells):
     """One panel per difficulty group present, plus the average when there are several; one
     bar row per method (the figure grows with both)."""
-    one_group = [c for c in cells if R.task_group(c["task"]) == "easy"]
+    one_group = [c for c in cells if task_group(c["task"]) == "easy"]
     assert one_group and len(one_group) < len(cells)
-    groups = {R.task_group(c["task"]) for c in cells}
+    groups = {task_group(c["task"]) for c in cells}
     small = R.plot_final_success(summarise(one_group), tmp_path / "one.png")
     full = R.plot_final_success(
         summarise(cells), tmp_path / "all.png", paper_reference={"DP3": {"easy": 91.0}}

@@ -63,6 +63,30 @@ def test_parse_method_and_config_errors(tmp_path):
     assert len(groups.tasks) == 6 and groups.tasks[-1] == "reach-v3"
 
 
+def test_toml_config_with_comments_and_dotted_overrides(tmp_path):
+    path = tmp_path / "tiny.toml"
+    path.write_text(
+        "# a study of one cell\n"
+        'name = "tiny_toml"\n'
+        'tasks = ["reach"]  # one Easy task\n'
+        'methods = ["mp1"]\n'
+        "[stage3]\n"
+        "epochs = 3\n"
+    )
+    cfg = load_study_config(path, ["stage3.epochs=1", "stage3.policy.horizon=4", "obs=state"])
+    assert cfg.name == "tiny_toml" and cfg.tasks == ["reach-v3"] and cfg.obs == "state"
+    assert cfg.stage3["epochs"] == 1 and cfg.stage3["policy"] == {"horizon": 4}
+    with pytest.raises(ValueError, match=r"unknown setting 'stage' .*the config's settings are"):
+        load_study_config(path, ["stage.epochs=1"])
+    with pytest.raises(ValueError, match=r"bad override 'epochs': write KEY=VALUE"):
+        load_study_config(path, ["epochs"])
+    with pytest.raises(ValueError, match=r"'name' is not a table"):
+        load_study_config(path, ["name.first=1"])
+    path.write_text('name = "unterminated\n')
+    with pytest.raises(ValueError, match=r"bad config file .*tiny.toml.*line 1"):
+        load_study_config(path)
+
+
 def test_mixed_action_free_source(tmp_path):
     """``action_free_extra`` adds an action-free source (own folder, own seeds); a study
     without it keeps its former demo settings, hence the fingerprints of its kept cells."""
@@ -305,9 +329,10 @@ def test_ablation_shares_the_main_study_folder(tmp_path):
 
 def test_cli_study(tmp_path, capsys):
     config = tmp_path / "tiny.json"
-    config.write_text(json.dumps(TINY | {"methods": ["mp1"]}))
+    config.write_text(json.dumps(TINY | {"methods": ["mp1", "dp3"]}))
     out = tmp_path / "cli"
-    assert cli_main(["study", "--config", str(config), "--out", str(out), "--no-progress"]) == 0
+    argv = ["study", "--config", str(config), "--out", str(out), "--no-progress"]
+    assert cli_main([*argv, "--set", 'methods=["mp1"]']) == 0  # the override keeps one cell
     text = capsys.readouterr().out
     assert "mp1" in text and "report" in text and "cells 1/1" in text
     assert cli_main(["study", "--config", "nope", "--out", str(out)]) == 2

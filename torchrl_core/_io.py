@@ -354,7 +354,7 @@ def verify_torch_file(path: str | os.PathLike, *, what: str = "torch file", fix:
 
     Args:
         path: the file.
-        what: how to name it in messages (``"policy file"``, ``"Stage-III checkpoint"``).
+        what: how to name it in messages (``"policy file"``, ``"Stage III checkpoint"``).
         fix: what the user should do about a bad file, appended to the error message.
 
     Returns:

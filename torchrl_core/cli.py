@@ -673,7 +673,18 @@ def _add_study(sub: argparse._SubParsersAction) -> None:
             f"Shipped configs: {', '.join(SHIPPED_STUDIES)}."
         ),
     )
-    p.add_argument("--config", required=True, help="a shipped config name or a JSON file")
+    p.add_argument(
+        "--config", required=True, help="a shipped config name, or a TOML (or JSON) file"
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        dest="overrides",
+        help="change one setting of the config (repeatable), e.g. --set stage3.epochs=5 "
+        "--set 'seeds=[0, 1]'; VALUE is read as a TOML value, else as a string",
+    )
     p.add_argument("--out", default=None, help="study folder (default: runs/<config name>)")
     p.add_argument("--max-cells", type=int, default=None, help="stop after this many cells")
     p.add_argument("--only", nargs="+", default=None, help="run only these methods' cells")
@@ -730,10 +741,7 @@ def _print_study(result: dict) -> None:
 def _cmd_study(args: argparse.Namespace) -> int:
     from torchrl_core.pipeline.study import load_study_config, run_study
 
-    try:
-        cfg = load_study_config(args.config)
-    except json.JSONDecodeError as err:
-        raise ValueError(f"--config {args.config!r} is not valid JSON: {err}") from err
+    cfg = load_study_config(args.config, args.overrides)
     if args.device is not None:
         from torchrl_core.pipeline._device import check_device_name
 
@@ -744,7 +752,7 @@ def _cmd_study(args: argparse.Namespace) -> int:
         raise ValueError(f"--only: methods {unknown} are not in the study's {cfg.methods}.")
     executor = None
     if args.executor != "none":
-        from torchrl_core.pipeline.distributed import make_study_executor
+        from torchrl_core.pipeline.study_executors import make_study_executor
 
         folder = None if args.executor == "processes" else os.path.join(out, "jobs")
         options = _executor_options(args.executor_option)

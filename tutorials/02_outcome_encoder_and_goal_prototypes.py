@@ -398,6 +398,6 @@ fig.savefig(OUT / "similarity_to_goal.png", dpi=120)
 #
 # **Further reading**: `docs/stage1_outcome_encoder.md` and `docs/stage2_and_transforms.md`; the
 # CLI versions `torchrl-core train-encoder` and `torchrl-core build-prototypes`; the ablations of
-# the losses (`configs/ablation_losses.json`, paper Table 3) and of the prototypes
-# (`configs/ablation_prototypes.json`, Table 4); tutorial 03, which conditions a policy on these
+# the losses (`configs/ablation_losses.toml`, paper Table 3) and of the prototypes
+# (`configs/ablation_prototypes.toml`, Table 4); tutorial 03, which conditions a policy on these
 # prototypes.

@@ -1,1 +1,1 @@
-"""Shipped study configs (JSON), read by :func:`torchrl_core.pipeline.study.load_study_config`."""
+"""Shipped study configs (TOML), read by :func:`torchrl_core.pipeline.study.load_study_config`."""

@@ -1,11 +1,11 @@
-"""NaN / inf guards shared by the training loops.
+"""NaN / inf guards of the training loop.
 
 Two places can bring a non-finite number into the weights: the data (a corrupted or badly
-converted demo) and the loss (a diverging step). Both loops check the data once, before training,
-and every loss before its update. A non-finite loss either stops the run (``"raise"``, the
-default: the last checkpoint is intact) or skips that update (``"skip"``: logged and counted,
-with a stop after :data:`MAX_CONSECUTIVE_SKIPS` skips in a row, which means the run has
-diverged rather than met one bad batch).
+converted demo) and the loss (a diverging step). Each stage checks its data once, before training,
+and the loop checks every loss before its update. A non-finite loss either stops the run
+(``"raise"``, the default: the last checkpoint is intact) or skips that update (``"skip"``: logged
+and counted, the next batch taking its place), with a stop after :data:`MAX_CONSECUTIVE_SKIPS`
+skips in a row, which means the run has diverged rather than met one bad batch.
 """
 
 from __future__ import annotations

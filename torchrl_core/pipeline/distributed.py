@@ -1,72 +1,26 @@
-"""Scaling past one process: DDP training under ``torchrun``, and study cells as cluster jobs.
+"""Data-parallel training under ``torchrun``: who this process is, and the loop's collectives.
 
-Training on several processes (:class:`DistributedContext`)
-    ``torchrun`` starts one process per rank and gives each the environment variables ``RANK``,
-    ``WORLD_SIZE``, ``LOCAL_RANK``, ``MASTER_ADDR`` and ``MASTER_PORT``. :func:`init_distributed`
-    reads them and joins the process group: backend ``gloo`` for ``device="cpu"``, ``nccl`` for
-    CUDA (each rank on ``cuda:LOCAL_RANK``). Without those variables it returns a
-    single-process context, and every helper below is then the identity: a run that is not
-    launched by ``torchrun`` does exactly what it did before.
-
-    The maths of one DDP step, as :func:`~torchrl_core.pipeline.policy_training.train_policy`
-    does it:
-
-    * every rank draws the same *global* batch (``batch_size`` windows, the sampler seeded alike
-      on every rank) and keeps its contiguous slice (:meth:`DistributedContext.shard`), so the
-      global batch, hence the epoch and the learning-rate schedule, do not depend on the number
-      of processes; ``batch_size`` must be a multiple of ``WORLD_SIZE``;
-    * each rank computes the loss of its slice with its own random stream (rank 0 keeps the
-      single-process stream, rank ``r > 0`` is reseeded with :func:`rank_seed`), scaled by
-      :meth:`DistributedContext.loss_weight` so that the average DDP takes over the ranks is the
-      global batch's loss (the DP3 loss is a mean over the valid, unpadded steps, and the ranks'
-      slices hold different numbers of them);
-    * :class:`~torch.nn.parallel.DistributedDataParallel` all-reduces the gradients; every rank
-      then takes the same AdamW step and the same EMA update, so the replicas stay bitwise equal
-      (checked at the end of training, :meth:`DistributedContext.check_replicas`) and no
-      weights are ever broadcast after the start;
-    * only rank 0 writes the run folder (logs, checkpoints, ``policy.pt``) and runs the periodic
-      evaluations; the other ranks wait for it.
-
-    MeanFlow's ``torch.func.jvp`` runs inside the wrapped module (:class:`TrainingStep`, the
-    policy's condition + the backbone loss), on the plain inner network: DDP only sees the
-    module's forward and backward, so the JVP needs no special handling (tested on CPU/gloo).
-
-    Stage I (:func:`~torchrl_core.pipeline.outcome_training.train_outcome_encoder`) follows the
-    same pattern (same global batch on every rank, rank 0 writes, one DDP-wrapped module:
-    :class:`OutcomeTrainingStep`), with one difference: the terminal InfoNCE contrasts each
-    anchor with the *other rows of the batch*, so a rank cannot compute it from its slice.
-    Each rank encodes its slice only, :meth:`DistributedContext.all_gather` collects the
-    embeddings of the whole global batch *with their gradient*, and every rank computes the
-    InfoNCE of the global batch: its value is the single-process loss. Its gradient needs no
-    weight: the backward of the all-gather sums, over the ``W`` ranks, the (equal) gradients
-    each rank's copy of the loss sends to this rank's rows, i.e. ``W`` times the global
-    loss's gradient for them; DDP's average over the ranks divides by ``W`` again, leaving the
-    global gradient. The auxiliary heads' losses are computed on the slice and weighted like
-    a mean over rows (``W * local / total``: 1 for the terminal head, the slices' share of the
-    valid rows for the masked time-to-goal mean).
-
-Study cells as jobs (:func:`make_study_executor`)
-    :func:`~torchrl_core.pipeline.run_study` takes ``executor=``: any object with
-    ``submit(fn, *args)`` returning a job with ``result()`` (a :mod:`concurrent.futures`
-    executor, a `submitit <https://github.com/facebookincubator/submitit>`_ executor for Slurm).
-    :func:`make_study_executor` builds the usual ones by name. submitit is an optional extra
-    (``pip install "torchrl-core[cluster]"``), imported only when asked for.
-
-See ``docs/scale_out.md`` for the command lines, what is tested, and the caveats.
+:func:`init_distributed` reads ``torchrun``'s environment (``RANK``, ``WORLD_SIZE``,
+``LOCAL_RANK``, ``MASTER_ADDR``, ``MASTER_PORT``) and joins the process group (``gloo`` on CPUs,
+``nccl`` on GPUs); without them it returns a single-process :class:`DistributedContext`, whose
+helpers are then the identity, so a run not launched by ``torchrun`` is unchanged. Every rank
+draws the same global batch and keeps its slice (:meth:`DistributedContext.shard`); each loss
+says what its mean runs over, so that DDP's average over the ranks is the global batch's loss
+(:meth:`DistributedContext.loss_weight`); Stage I's terminal InfoNCE sees the whole batch through
+an all-gather with gradient (:class:`OutcomeTrainingStep`); rank 0 alone writes and evaluates.
+The derivation of the weights and gradients, what is tested and the caveats are in
+``docs/scale_out.md``; study cells as cluster jobs are :mod:`torchrl_core.pipeline.study_executors`.
 """
 
 from __future__ import annotations
 
-import concurrent.futures
 import datetime
 import hashlib
 import inspect
-import multiprocessing
 import os
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -78,7 +32,6 @@ from torchrl_core.pipeline._device import check_device_name, resolve_device
 
 __all__ = [
     "DEFAULT_TIMEOUT_MINUTES",
-    "EXECUTOR_KINDS",
     "TORCHRUN_ENV_VARS",
     "DistributedContext",
     "OutcomeTrainingStep",
@@ -86,7 +39,6 @@ __all__ = [
     "distributed_session",
     "init_distributed",
     "launched_by_torchrun",
-    "make_study_executor",
     "rank_seed",
     "shard_bounds",
 ]
@@ -95,8 +47,6 @@ __all__ = [
 TORCHRUN_ENV_VARS = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
 #: how long a rank waits in a collective (e.g. while rank 0 runs a periodic evaluation).
 DEFAULT_TIMEOUT_MINUTES = 120.0
-#: the names :func:`make_study_executor` accepts.
-EXECUTOR_KINDS = ("processes", "local", "debug", "slurm")
 
 
 def launched_by_torchrun(environ: Mapping[str, str] | None = None) -> bool:
@@ -625,76 +575,3 @@ class OutcomeTrainingStep(nn.Module):
             f"{type(sub).__name__}(reduction={sub.reduction!r}) cannot be trained under DDP: a "
             "loss must be a scalar; accepted reductions: 'mean', 'sum'."
         )
-
-
-# ----------------------------------------------------------------------------- study executors
-
-
-def make_study_executor(kind: str, folder: str | Path | None = None, **parameters: Any) -> Any:
-    """An executor for :func:`~torchrl_core.pipeline.run_study` (``executor=``), by name.
-
-    Args:
-        kind: ``"processes"``: a :class:`concurrent.futures.ProcessPoolExecutor` on this machine
-            (``max_workers`` cells at a time, default 1; spawned processes); ``"slurm"``:
-            submitit's Slurm executor, one job per cell, submitted as one job array;
-            ``"local"``: submitit's local executor (each cell a subprocess with its own logs,
-            all started at once: a dry run of the Slurm path); ``"debug"``: submitit's
-            in-process debug executor.
-        folder: where submitit keeps its job files and logs (required for the submitit kinds).
-        parameters: submitit's ``update_parameters`` (e.g. ``timeout_min``, ``gpus_per_node``,
-            ``cpus_per_task``, ``mem_gb``, ``slurm_partition``, ``slurm_array_parallelism``);
-            ``timeout_min`` defaults to 720 (submitit's own default, a few minutes, would cut
-            a cell short). For ``"processes"``: ``max_workers`` only.
-
-    Raises:
-        ValueError: an unknown ``kind`` or parameter, or no ``folder`` for submitit.
-        ImportError: submitit is not installed (``pip install "torchrl-core[cluster]"``).
-        RuntimeError: ``"slurm"`` on a machine without Slurm's ``srun``.
-
-    Examples:
-        >>> ex = make_study_executor("processes", max_workers=2)
-        >>> type(ex).__name__
-        'ProcessPoolExecutor'
-        >>> ex.shutdown()
-        >>> make_study_executor("cloud")
-        Traceback (most recent call last):
-        ...
-        ValueError: unknown executor 'cloud'; accepted values: 'processes', 'local', 'debug', 'slurm'.
-    """
-    if kind not in EXECUTOR_KINDS:
-        raise ValueError(
-            f"unknown executor {kind!r}; accepted values: "
-            + ", ".join(repr(k) for k in EXECUTOR_KINDS)
-            + "."
-        )
-    if kind == "processes":
-        extra = set(parameters) - {"max_workers"}
-        if extra:
-            raise ValueError(f"executor 'processes' takes only max_workers, not {sorted(extra)}.")
-        # spawned, not forked: a forked torch process with running threads can deadlock
-        return concurrent.futures.ProcessPoolExecutor(
-            max_workers=int(parameters.get("max_workers", 1)),
-            mp_context=multiprocessing.get_context("spawn"),
-        )
-    try:
-        import submitit
-    except ImportError as err:
-        raise ImportError(
-            f"executor {kind!r} needs submitit, which is not installed: "
-            'pip install "torchrl-core[cluster]" (or pip install submitit).'
-        ) from err
-    if folder is None:
-        raise ValueError(f"executor {kind!r} needs a folder for submitit's job files and logs.")
-    try:
-        executor = submitit.AutoExecutor(folder=str(folder), cluster=kind)
-    except RuntimeError as err:  # submitit's Slurm executor looks for srun at once
-        raise RuntimeError(
-            f"executor {kind!r}: no Slurm here ({err}); submit from a Slurm login node, or use "
-            "executor 'local' to try the same jobs on this machine."
-        ) from err
-    parameters = {"timeout_min": 720, "name": "torchrl-core-cell", **parameters}
-    try:
-        executor.update_parameters(**parameters)
-    except (NameError, AssertionError, ValueError) as err:
-        raise ValueError(f"bad parameters for submitit's {kind!r} executor: {err}") from err
-    return executor

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,10 +25,8 @@ import torch
 from tensordict import TensorDictBase
 from torchrl import torchrl_logger
 from torchrl.data import ReplayBuffer, TensorStorage
-from torchrl.record.loggers import get_logger
-from tqdm.auto import tqdm
 
-from torchrl_core._io import atomic_torch_save, load_torch_file
+from torchrl_core._io import atomic_write_text
 from torchrl_core.data.dataset import DemoDataset, find_demo_datasets, read_metadata
 from torchrl_core.data.terminal_sampler import (
     DEFAULT_TERMINAL_WINDOW,
@@ -43,26 +40,21 @@ from torchrl_core.modules import (
     save_outcome_encoder,
 )
 from torchrl_core.objectives import OutcomeRepresentationLoss
-from torchrl_core.pipeline._device import (
-    check_device_name,
-    rng_states,
-    set_rng_states,
-    to_cpu,
-)
-from torchrl_core.pipeline._finite import (
-    MAX_CONSECUTIVE_SKIPS,
-    check_finite_frames,
-    check_non_finite_policy,
-    non_finite_loss_message,
-)
-from torchrl_core.pipeline._run_dir import check_resumable, prepare_run_dir
+from torchrl_core.pipeline._device import check_device_name
+from torchrl_core.pipeline._finite import check_finite_frames, check_non_finite_policy
 from torchrl_core.pipeline.distributed import (
     DistributedContext,
     OutcomeTrainingStep,
     distributed_session,
-    shard_bounds,
 )
 from torchrl_core.pipeline.outcome_diagnostics import evaluate_outcome_encoder
+from torchrl_core.pipeline.training_loop import (
+    LoopSettings,
+    StepLoss,
+    TrainingStage,
+    run_training,
+    start_run,
+)
 from torchrl_core.tasks import resolve_task_name
 
 __all__ = [
@@ -301,10 +293,6 @@ _RESUME_MAY_CHANGE = {
 
 # checkpoint.pt: older ones carry no format and are read as version 1 (with a warning)
 _CHECKPOINT_FORMAT, _CHECKPOINT_FORMAT_VERSION = "torchrl_core.stage1_checkpoint", 1
-_BAD_CHECKPOINT = (
-    "Start this run again: overwrite=True (CLI: --overwrite; in a study, delete this "
-    "checkpoint.pt and rerun)."
-)
 
 
 def train_outcome_encoder(
@@ -336,6 +324,98 @@ def train_outcome_encoder(
         )
 
 
+class _OutcomeStage(TrainingStage):
+    """Stage I's update: the terminal contrastive batch through the Stage-I objective (eq. 4)."""
+
+    def __init__(
+        self,
+        cfg: OutcomeTrainingConfig,
+        ctx: DistributedContext,
+        train_frames: TensorDictBase,
+        in_dim: int,
+    ) -> None:
+        self.ctx = ctx
+        self.sampler = TerminalContrastiveSampler(
+            train_frames,
+            num_negatives=cfg.num_negatives,
+            negative_mix=cfg.negative_mix,
+            num_step_frames=cfg.num_step_frames,
+            seed=cfg.seed,
+        )
+        self.buffer = ReplayBuffer(
+            storage=TensorStorage(train_frames),
+            sampler=self.sampler,
+            batch_size=cfg.batch_size,
+            transform=ContrastiveBatchTransform(cfg.obs_key, cfg.num_step_frames),
+        )
+        self.enc_cfg = cfg.encoder_config(in_dim=in_dim)
+        self.encoder, self.heads = self.enc_cfg.build_encoder(), self.enc_cfg.build_heads()
+        if self.encoder.input_normalizer is not None:
+            # fitted once on the training frames (every point of every cloud); a buffer, so it
+            # is saved in encoder.pt and applied wherever the encoder runs
+            self.encoder.fit_input_normalizer(train_frames.get(cfg.obs_key), repr(cfg.obs_key))
+        self.module = OutcomeRepresentationLoss(
+            self.encoder,
+            self.heads,
+            lambda_nce=cfg.lambda_nce,
+            lambda_ttg=cfg.lambda_ttg,
+            lambda_term=cfg.lambda_term,
+            temperature=cfg.temperature,
+            in_batch_negatives=cfg.in_batch_negatives,
+            pos_weight=_pos_weight(cfg.terminal_pos_weight, train_frames),
+        )
+        self.module.set_observation_key(cfg.obs_key)
+        self.module.to(ctx.device)  # the encoder, the heads and the loss's buffers (pos_weight)
+        # one module for the loss over the global batch (DDP all-reduces its gradients); a
+        # head whose term is off (lambda 0) gets no gradient, which DDP must be told
+        self.train_step = ctx.wrap(
+            OutcomeTrainingStep(self.module, ctx),
+            find_unused_parameters=cfg.lambda_ttg == 0 or cfg.lambda_term == 0,
+        )
+        self.optimizer = torch.optim.AdamW(
+            self.module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay
+        )
+
+    def compute_loss(self) -> StepLoss:
+        batch = self.buffer.sample()  # the global batch: under DDP, the same on every rank
+        if self.ctx.device.type != "cpu":
+            batch = batch.to(self.ctx.device, non_blocking=True)  # safe without a sync
+        metrics = self.train_step(batch)  # under DDP: this rank's share (OutcomeTrainingStep)
+        loss_keys = [k for k in metrics.keys() if k.startswith("loss_")]
+        return StepLoss(sum(metrics[k] for k in loss_keys), metrics, loss_keys, batch)
+
+    def scalars(self, loss: StepLoss) -> dict[str, float]:
+        # under DDP the averages over the ranks: the global batch's values
+        scalars = {k: self.ctx.mean(v.detach()) for k, v in loss.metrics.items()}
+        scalars["loss_total"] = self.ctx.mean(loss.total.detach())
+        return scalars
+
+    def postfix(self, scalars: dict[str, float]) -> dict[str, str]:
+        return {
+            "loss": f"{scalars['loss_total']:.3f}",
+            "acc": f"{scalars.get('nce_accuracy', 0):.2f}",
+        }
+
+    def finish(self, step: int, logger: Any) -> None:
+        self.ctx.check_replicas(self.module, "Stage-I encoder")  # DDP: bitwise equal, or raise
+
+    # under DDP rank 0 saves: the ranks' weights, optimiser, sampler and random streams are the
+    # same (nothing in Stage I draws per-rank random numbers)
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "encoder": self.encoder.state_dict(),
+            "heads": self.heads.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "sampler": self.sampler.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.encoder.load_state_dict(state["encoder"])
+        self.heads.load_state_dict(state["heads"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.sampler.load_state_dict(state["sampler"])
+
+
 def _train_outcome_encoder(
     cfg: OutcomeTrainingConfig,
     ctx: DistributedContext,
@@ -344,224 +424,82 @@ def _train_outcome_encoder(
     overwrite: bool,
     progress: bool,
 ) -> OutcomeTrainingResult:
-    device = ctx.device
     out = Path(cfg.out)
-    if ctx.enabled:
-        shard_bounds(cfg.batch_size, ctx.rank, ctx.world_size)  # an uneven split fails early
-
-    def start_run_dir() -> Path | None:
-        path = prepare_run_dir(
-            out, resume=resume, overwrite=overwrite, marker="stage1_config.json", what="Stage-I"
-        )
-        (out / "stage1_config.json").write_text(json.dumps(asdict(cfg), indent=2))
-        return path
-
-    checkpoint_path = ctx.run_on_main(start_run_dir)  # under DDP: rank 0 only, errors on all
+    checkpoint = start_run(
+        ctx,
+        out,
+        config=asdict(cfg),
+        marker="stage1_config.json",
+        what="Stage-I",
+        batch_size=cfg.batch_size,
+        resume=resume,
+        overwrite=overwrite,
+    )
     torch.manual_seed(cfg.seed)
-
     datasets = find_stage1_datasets(cfg)
     frames = build_outcome_frames(
         datasets, cfg.obs_key, window=cfg.window, num_points=cfg.num_points
     )
     check_finite_frames(frames, "Stage I")
     train_frames, eval_frames = _split_frames(frames, cfg.eval_fraction)
-    sampler = TerminalContrastiveSampler(
-        train_frames,
-        num_negatives=cfg.num_negatives,
-        negative_mix=cfg.negative_mix,
-        num_step_frames=cfg.num_step_frames,
-        seed=cfg.seed,
-    )
-    buffer = ReplayBuffer(
-        storage=TensorStorage(train_frames),
-        sampler=sampler,
-        batch_size=cfg.batch_size,
-        transform=ContrastiveBatchTransform(cfg.obs_key, cfg.num_step_frames),
-    )
-
-    enc_cfg = cfg.encoder_config(in_dim=frames.get(cfg.obs_key).shape[-1])
-    encoder, heads = enc_cfg.build_encoder(), enc_cfg.build_heads()
-    if encoder.input_normalizer is not None:
-        # fitted once on the training frames (every point of every cloud); a buffer, so it is
-        # saved in encoder.pt and applied wherever the encoder runs
-        encoder.fit_input_normalizer(train_frames.get(cfg.obs_key), repr(cfg.obs_key))
-    loss_module = OutcomeRepresentationLoss(
-        encoder,
-        heads,
-        lambda_nce=cfg.lambda_nce,
-        lambda_ttg=cfg.lambda_ttg,
-        lambda_term=cfg.lambda_term,
-        temperature=cfg.temperature,
-        in_batch_negatives=cfg.in_batch_negatives,
-        pos_weight=_pos_weight(cfg.terminal_pos_weight, train_frames),
-    )
-    loss_module.set_observation_key(cfg.obs_key)
-    loss_module.to(device)  # the encoder, the heads and the loss's buffers (pos_weight)
-    # one module for the loss over the global batch (DDP all-reduces its gradients); a head
-    # whose term is off (lambda 0) gets no gradient, which DDP must be told
-    train_step = ctx.wrap(
-        OutcomeTrainingStep(loss_module, ctx),
-        find_unused_parameters=cfg.lambda_ttg == 0 or cfg.lambda_term == 0,
-    )
-    optimizer = torch.optim.AdamW(
-        loss_module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay
-    )
-
-    step, elapsed, skipped, skipped_in_a_row = 0, 0.0, 0, 0
-    logger_state = None
-    if checkpoint_path is not None:
-        # CPU tensors in the file; load_state_dict copies them onto the modules' device, and
-        # the optimiser moves its state to its parameters' device
-        state = load_torch_file(
-            checkpoint_path,
-            what="Stage-I checkpoint",
-            fix=_BAD_CHECKPOINT,
-            format=_CHECKPOINT_FORMAT,
-            version=_CHECKPOINT_FORMAT_VERSION,
-            legacy_ok=True,
-            weights_only=False,
-        )
-        check_resumable(state["config"], asdict(cfg), checkpoint_path, _RESUME_MAY_CHANGE)
-        encoder.load_state_dict(state["encoder"])
-        heads.load_state_dict(state["heads"])
-        optimizer.load_state_dict(state["optimizer"])
-        sampler.load_state_dict(state["sampler"])
-        set_rng_states(state, device)
-        step, elapsed, logger_state = state["step"], state["seconds"], state.get("logger")
-        torchrl_logger.info(f"Resuming Stage I from step {step} ({checkpoint_path})")
-    logger = (
-        get_logger(
-            cfg.logger,
-            logger_name=str(out / "logs"),
-            experiment_name="stage1",
-            state_dict=logger_state,
-        )
-        if cfg.logger and ctx.is_main
-        else None
-    )
-
-    def save_checkpoint() -> None:
-        # under DDP rank 0 only: the ranks' weights, optimiser, sampler and random streams are
-        # the same (nothing in Stage I draws per-rank random numbers)
-        if not ctx.is_main:
-            return
-        atomic_torch_save(
-            {
-                "format": _CHECKPOINT_FORMAT,
-                "format_version": _CHECKPOINT_FORMAT_VERSION,
-                "step": step,
-                "seconds": elapsed,
-                "encoder": to_cpu(encoder.state_dict()),
-                "heads": to_cpu(heads.state_dict()),
-                "optimizer": to_cpu(optimizer.state_dict()),
-                "sampler": sampler.state_dict(),
-                **rng_states(device),
-                "logger": logger.state_dict()
-                if logger is not None and hasattr(logger, "state_dict")
-                else None,
-                "config": asdict(cfg),
-            },
-            out / "checkpoint.pt",
-        )
-
-    budget = None if cfg.max_minutes is None else cfg.max_minutes * 60
-    bar = tqdm(
-        total=cfg.max_steps,
-        initial=step,
+    stage = _OutcomeStage(cfg, ctx, train_frames, in_dim=frames.get(cfg.obs_key).shape[-1])
+    settings = LoopSettings(
+        what="Stage I",
         desc="Stage I",
-        unit="step",
-        disable=not progress or not ctx.is_main,
+        experiment_name="stage1",
+        total_steps=cfg.max_steps,
+        max_minutes=cfg.max_minutes,
+        log_every=cfg.log_every,
+        checkpoint_every=cfg.checkpoint_every,
+        on_non_finite=cfg.on_non_finite,
+        logger=cfg.logger,
+        seed=cfg.seed,
+        config=asdict(cfg),
+        may_change=_RESUME_MAY_CHANGE,
+        checkpoint_format=_CHECKPOINT_FORMAT,
+        checkpoint_version=_CHECKPOINT_FORMAT_VERSION,
     )
-    start = time.perf_counter() - elapsed
-    while step < cfg.max_steps and (budget is None or ctx.all_true(elapsed < budget)):
-        loss_module.train()
-        batch = buffer.sample()  # the global batch: under DDP, the same on every rank
-        if device.type != "cpu":
-            batch = batch.to(device, non_blocking=True)  # host to device: safe without a sync
-        metrics = train_step(batch)  # under DDP: this rank's share (see OutcomeTrainingStep)
-        loss_keys = [k for k in metrics.keys() if k.startswith("loss_")]
-        total = sum(metrics[k] for k in loss_keys)
-        if not ctx.all_true(torch.isfinite(total)):  # under DDP: every rank decides alike
-            message = non_finite_loss_message("Stage I", step + 1, metrics, loss_keys, batch)
-            skipped_in_a_row += 1
-            if cfg.on_non_finite == "raise" or skipped_in_a_row > MAX_CONSECUTIVE_SKIPS:
-                raise FloatingPointError(message)
-            skipped += 1
-            torchrl_logger.warning(f"{message} Update skipped (on_non_finite='skip').")
-            continue
-        skipped_in_a_row = 0
-        optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        optimizer.step()
-        step += 1
-        elapsed = time.perf_counter() - start
-        bar.update(1)
-        if step % cfg.log_every == 0 or step == 1:
-            # under DDP the averages over the ranks: the global batch's values
-            scalars = {k: ctx.mean(v.detach()) for k, v in metrics.items()}
-            scalars["loss_total"] = ctx.mean(total.detach())
-            bar.set_postfix(
-                loss=f"{scalars['loss_total']:.3f}", acc=f"{scalars.get('nce_accuracy', 0):.2f}"
-            )
-            if logger is not None:
-                for k, v in scalars.items():
-                    logger.log_scalar(f"train/{k}", v, step=step)
-        if step % cfg.checkpoint_every == 0:
-            save_checkpoint()
-    bar.close()
-    ctx.check_replicas(loss_module, "Stage-I encoder")  # under DDP: bitwise equal, or raise
-    save_checkpoint()
-    samples = step * cfg.batch_size
+    run = run_training(stage, settings, out=out, checkpoint=checkpoint, ctx=ctx, progress=progress)
+    samples_per_second = run.steps * cfg.batch_size / max(run.seconds, 1e-9)
     torchrl_logger.info(
-        f"Stage I: {step} steps in {elapsed:.0f} s ({samples / max(elapsed, 1e-9):.1f} samples/s)"
+        f"Stage I: {run.steps} steps in {run.seconds:.0f} s ({samples_per_second:.1f} samples/s)"
     )
-
     # The held-out diagnostics (sklearn, matplotlib) read CPU tensors: run them on the CPU; the
     # encoder file is written from CPU tensors as well.
-    encoder.cpu()
-    heads.cpu()
-    encoder_path = out / "encoder.pt"
-    diagnostics = ctx.run_on_main(  # under DDP: rank 0 evaluates and writes; all return its
-        _write_outputs,
-        cfg,
-        out,
-        encoder,
-        heads,
-        enc_cfg,
-        datasets,
-        eval_frames,
-        logger,
-        {
-            "steps": step,
-            "train_seconds": round(elapsed, 1),
-            "negative_mix_drawn": sampler.mix_report(),
-            "skipped_non_finite_updates": skipped,
-            "train_frames": int(train_frames.shape[0]),
-            "eval_frames": int(eval_frames.shape[0]),
-        },
+    stage.encoder.cpu()
+    stage.heads.cpu()
+    facts = {
+        "steps": run.steps,
+        "train_seconds": round(run.seconds, 1),
+        "negative_mix_drawn": stage.sampler.mix_report(),
+        "skipped_non_finite_updates": run.skipped,
+        "train_frames": int(train_frames.shape[0]),
+        "eval_frames": int(eval_frames.shape[0]),
+    }
+    # under DDP: rank 0 evaluates and writes; every rank returns its diagnostics
+    diagnostics = ctx.run_on_main(
+        _write_outputs, cfg, out, stage, datasets, eval_frames, run.logger, facts
     )
     return OutcomeTrainingResult(
-        encoder_path=encoder_path,
+        encoder_path=out / "encoder.pt",
         diagnostics=diagnostics,
-        steps=step,
-        seconds=elapsed,
-        samples_per_second=samples / max(elapsed, 1e-9),
+        steps=run.steps,
+        seconds=run.seconds,
+        samples_per_second=samples_per_second,
     )
 
 
 def _write_outputs(
     cfg: OutcomeTrainingConfig,
     out: Path,
-    encoder: torch.nn.Module,
-    heads: torch.nn.Module,
-    enc_cfg: OutcomeEncoderConfig,
+    stage: _OutcomeStage,
     datasets: list[DemoDataset],
     eval_frames: TensorDictBase,
     logger: Any,
     facts: dict[str, Any],
 ) -> dict[str, Any]:
     """The held-out diagnostics, ``diagnostics.json`` and ``encoder.pt``; returns the first."""
-    step = facts["steps"]
+    step, encoder, heads = facts["steps"], stage.encoder, stage.heads
     diagnostics = evaluate_outcome_encoder(
         encoder,
         heads,
@@ -576,11 +514,11 @@ def _write_outputs(
         for k, v in diagnostics.items():
             if isinstance(v, (int, float)):
                 logger.log_scalar(f"eval/{k}", float(v), step=step)
-    (out / "diagnostics.json").write_text(json.dumps(diagnostics, indent=2))
+    atomic_write_text(out / "diagnostics.json", json.dumps(diagnostics, indent=2))
     save_outcome_encoder(
         out / "encoder.pt",
         encoder,
-        enc_cfg,
+        stage.enc_cfg,
         extra={
             "heads": heads.state_dict(),
             "stage1": asdict(cfg),

@@ -16,7 +16,6 @@ from __future__ import annotations
 import functools
 import json
 import math
-import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -26,8 +25,6 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 from torchrl import torchrl_logger
-from torchrl.record.loggers import get_logger
-from tqdm.auto import tqdm
 
 from torchrl_core._io import atomic_torch_save, atomic_write_text, load_torch_file
 from torchrl_core.data import ChunkWindowBuffer, DemoDataset
@@ -41,24 +38,12 @@ from torchrl_core.modules import (
     load_outcome_encoder,
     make_ema,
 )
-from torchrl_core.pipeline._device import (
-    check_device_name,
-    rng_states,
-    set_rng_states,
-    to_cpu,
-)
-from torchrl_core.pipeline._finite import (
-    MAX_CONSECUTIVE_SKIPS,
-    check_finite_frames,
-    check_non_finite_policy,
-    non_finite_loss_message,
-)
-from torchrl_core.pipeline._run_dir import check_resumable, prepare_run_dir
+from torchrl_core.pipeline._device import check_device_name, to_cpu
+from torchrl_core.pipeline._finite import check_finite_frames, check_non_finite_policy
 from torchrl_core.pipeline.distributed import (
     DistributedContext,
     TrainingStep,
     distributed_session,
-    shard_bounds,
 )
 from torchrl_core.pipeline.evaluation import (
     EvaluationResult,
@@ -66,6 +51,13 @@ from torchrl_core.pipeline.evaluation import (
     evaluate_with_backend,
 )
 from torchrl_core.pipeline.policy_env import make_chunk_actor, make_policy_env
+from torchrl_core.pipeline.training_loop import (
+    LoopSettings,
+    StepLoss,
+    TrainingStage,
+    run_training,
+    start_run,
+)
 from torchrl_core.policies.config import PolicyConfig, build_policy, check_positive_int
 from torchrl_core.prototypes import GoalPrototypeBank
 from torchrl_core.tasks import TASK_INSTRUCTIONS, resolve_task_name, task_id
@@ -120,8 +112,9 @@ class PolicyTrainingConfig:
             another device (its numbers then differ from an uninterrupted run's).
         on_non_finite: a non-finite loss ``"raise"`` s ``FloatingPointError`` before the update,
             naming the step, the losses and the non-finite batch keys (default; the last
-            checkpoint is intact), or ``"skip"`` s that update (logged and counted; the step and
-            the LR schedule advance; 10 skips in a row stop the run). Non-finite demos (or
+            checkpoint is intact), or ``"skip"`` s that update (logged and counted; the next
+            batch takes its place, so the run still makes all its steps; 10 skips in a row stop
+            the run). Non-finite demos (or
             cached ``z_t``) are refused before training in both cases.
 
     Raises:
@@ -549,10 +542,6 @@ _RESUME_MAY_CHANGE = {
 }
 # checkpoint.pt: older ones carry no format and are read as version 1 (with a warning)
 _CHECKPOINT_FORMAT, _CHECKPOINT_FORMAT_VERSION = "torchrl_core.stage3_checkpoint", 1
-_BAD_CHECKPOINT = (
-    "Start this run again: overwrite=True (CLI: --overwrite; in a study, delete this "
-    "checkpoint.pt and rerun)."
-)
 
 
 def _save_policy_file(
@@ -722,6 +711,177 @@ def train_policy(
         return _train_policy(cfg, ctx, resume=resume, overwrite=overwrite, progress=progress)
 
 
+@dataclass
+class _PolicyData:
+    """What Stage III reads before building a policy: the robot demos' frames with ``z_t`` and
+    ``z_goal`` cached (both frozen), and what the evaluation envs need to match them."""
+
+    tasks: list[str]
+    observation: dict[str, Any]
+    encoder: nn.Module | None
+    enc_cfg: OutcomeEncoderConfig | None
+    table: dict[int, torch.Tensor] | None
+    frames: list[TensorDict]
+
+    @property
+    def encoder_obs_key(self) -> str | None:
+        return self.enc_cfg.obs_key if self.enc_cfg is not None else None
+
+
+def _load_policy_data(cfg: PolicyTrainingConfig, device: torch.device) -> _PolicyData:
+    pcfg: PolicyConfig = cfg.policy  # type: ignore[assignment]
+    by_task = _find_robot_datasets(cfg)
+    tasks = list(by_task)
+    encoder, enc_cfg = _load_encoder(
+        cfg.encoder if (pcfg.needs_z_t or pcfg.goal_source == "prototype") else None
+    )
+    if encoder is not None:
+        encoder.to(device)  # z_t is cached on the device (OutcomeEmbeddingTransform follows it)
+        if enc_cfg.embed_dim != pcfg.goal_dim:
+            raise ValueError(
+                f"the encoder's embed_dim is {enc_cfg.embed_dim} but the policy's goal_dim is "
+                f"{pcfg.goal_dim}: set policy goal_dim={enc_cfg.embed_dim}."
+            )
+    table = _goal_table(cfg, tasks, encoder)
+    goal = _goal_transform(pcfg, table, cfg.seed)
+    obs_key = enc_cfg.obs_key if enc_cfg is not None else None
+    frames = _prepare_frames(cfg, by_task, encoder if pcfg.needs_z_t else None, obs_key, goal)
+    return _PolicyData(tasks, _dataset_observation(by_task), encoder, enc_cfg, table, frames)
+
+
+class _PolicyStage(TrainingStage):
+    """Stage III's update: the backbone's own action loss on goal-conditioned windows (eq. 6-7),
+    with a cosine schedule, an EMA of the weights and periodic evaluations of the EMA policy."""
+
+    def __init__(self, cfg: PolicyTrainingConfig, ctx: DistributedContext, data: _PolicyData):
+        self.cfg, self.ctx, self.data = cfg, ctx, data
+        pcfg: PolicyConfig = cfg.policy  # type: ignore[assignment]
+        # the cloud's axes are fitted over every point of every frame; a cloud flattened onto a
+        # plane (a bad crop) is refused by name rather than left unscaled
+        normalizer = ObsActionNormalizer().fit(
+            torch.cat(data.frames), pcfg.normalized_keys, require_range=("point_cloud",)
+        )
+        self.buffer = ChunkWindowBuffer(
+            data.frames,
+            obs_keys=list(pcfg.obs_keys) + (["z_t"] if pcfg.needs_z_t else []),
+            horizon=pcfg.horizon,
+            n_obs_steps=pcfg.n_obs_steps,
+            anchor_keys=("task_id", "z_goal"),
+            batch_size=cfg.batch_size,
+            seed=cfg.seed,
+        )
+        self.steps_per_epoch = math.ceil(len(self.buffer) / cfg.batch_size)
+        self.total_steps = self.steps_per_epoch * cfg.epochs
+        self.module, self.loss_module = build_policy(pcfg, normalizer)
+        self.module.to(ctx.device)  # the fitted normalisers are buffers: they move with it
+        self.loss_module.to(ctx.device)
+        # one module for the loss (DDP all-reduces its gradients); the module itself when alone
+        self.train_step = ctx.wrap(TrainingStep(self.module, self.loss_module))
+        # the fused kernel updates every tensor in one pass: 3.5x faster than the per-tensor
+        # loop for the ~170 tensors of a point-cloud policy on a CPU (benchmarks/README.md)
+        self.optimizer = torch.optim.AdamW(
+            self.module.parameters(),
+            lr=cfg.lr,
+            weight_decay=cfg.weight_decay,
+            fused=ctx.device.type in ("cpu", "cuda"),
+        )
+        from diffusers.optimization import get_cosine_schedule_with_warmup
+
+        self.scheduler = get_cosine_schedule_with_warmup(
+            self.optimizer, cfg.warmup_steps, self.total_steps
+        )
+        self.ema = (
+            make_ema(self.module, power=cfg.ema_power, max_decay=cfg.ema_max_decay)
+            if cfg.ema
+            else None
+        )
+        self.evaluations: list[dict[str, Any]] = []
+        self.loss_keys: list[str] | None = None
+
+    @property
+    def eval_policy(self) -> GoalConditionedChunkPolicy:
+        return self.ema.module if self.ema is not None else self.module
+
+    def compute_loss(self) -> StepLoss:
+        batch = self.buffer.sample()  # the global batch: under DDP, the same on every rank
+        shard = self.ctx.shard(batch)  # this rank's slice (the batch itself for one process)
+        weight = self.ctx.loss_weight(self.loss_module, batch, shard)
+        if self.ctx.device.type != "cpu":
+            shard = shard.to(self.ctx.device, non_blocking=True)  # safe without a sync
+        metrics = self.train_step(shard)
+        self.loss_keys = self.loss_keys or [k for k in metrics.keys() if k.startswith("loss_")]
+        total = sum(metrics[k] for k in self.loss_keys)
+        if self.ctx.enabled:
+            total = total * weight  # DDP's average over the ranks is the global batch's loss
+        return StepLoss(total, metrics, self.loss_keys, shard)
+
+    def scalars(self, loss: StepLoss) -> dict[str, float]:
+        return {
+            "loss": self.ctx.mean(loss.total.detach()),  # the global batch's loss under DDP
+            "lr": self.scheduler.get_last_lr()[0],
+        }
+
+    def after_step(self, step: int, logger: Any) -> None:
+        if self.cfg.eval_every and step % self.steps_per_epoch == 0:
+            epoch = step // self.steps_per_epoch
+            if epoch % self.cfg.eval_every == 0:
+                self.evaluate(epoch, step, logger)
+
+    def finish(self, step: int, logger: Any) -> None:
+        self.ctx.check_replicas(self.module, "policy")  # DDP: bitwise equal on every rank
+        if self.ema is not None:
+            self.ctx.check_replicas(self.ema, "EMA")
+        last = self.evaluations[-1]["step"] if self.evaluations else None
+        if self.cfg.eval_every and last != step:
+            self.evaluate(step // self.steps_per_epoch, step, logger)
+
+    def evaluate(self, epoch: int, step: int, logger: Any) -> None:
+        """Rolls the EMA policy out in each task; under DDP rank 0 alone (the others wait at
+        the next collective)."""
+        if not self.ctx.is_main:
+            return
+        data = self.data
+        per_task = _evaluate_tasks(
+            self.eval_policy,
+            self.cfg,
+            data.tasks,
+            data.encoder,
+            data.encoder_obs_key,
+            data.table,
+            self.ctx.device,
+            data.observation,
+        )
+        successes = sum(r["successes"] for r in per_task.values())
+        episodes = sum(r["episodes"] for r in per_task.values())
+        record = {"epoch": epoch, "step": step, "success_rate": successes / episodes}
+        self.evaluations.append({**record, "tasks": per_task})
+        if logger is not None:
+            logger.log_scalar("eval/success_rate", record["success_rate"], step=step)
+            for task, r in per_task.items():
+                rate = r["successes"] / r["episodes"]
+                logger.log_scalar(f"eval/success_rate/{task}", rate, step=step)
+        torchrl_logger.info(f"Stage III epoch {epoch}: success rate {record['success_rate']:.2f}")
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "policy": self.module.state_dict(),
+            "ema": None if self.ema is None else self.ema.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "buffer": self.buffer.state_dict(),
+            "evaluations": self.evaluations,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.module.load_state_dict(state["policy"])
+        if self.ema is not None:
+            self.ema.load_state_dict(state["ema"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.buffer.load_state_dict(state["buffer"])
+        self.evaluations = state["evaluations"]
+
+
 def _train_policy(
     cfg: PolicyTrainingConfig,
     ctx: DistributedContext,
@@ -730,268 +890,75 @@ def _train_policy(
     overwrite: bool,
     progress: bool,
 ) -> PolicyTrainingResult:
-    device = ctx.device
     out = Path(cfg.out)
-    if ctx.enabled:
-        shard_bounds(cfg.batch_size, ctx.rank, ctx.world_size)  # an uneven split fails early
-
-    def start_run_dir() -> Path | None:
-        path = prepare_run_dir(
-            out, resume=resume, overwrite=overwrite, marker="policy_config.json", what="policy"
-        )
-        atomic_write_text(out / "policy_config.json", json.dumps(cfg.to_dict(), indent=2))
-        return path
-
-    checkpoint_path = ctx.run_on_main(start_run_dir)  # under DDP: rank 0 only, errors on all
-    torch.manual_seed(cfg.seed)
-    pcfg: PolicyConfig = cfg.policy  # type: ignore[assignment]
-
-    by_task = _find_robot_datasets(cfg)
-    tasks = list(by_task)
-    observation = _dataset_observation(by_task)
-    encoder, enc_cfg = _load_encoder(
-        cfg.encoder if (pcfg.needs_z_t or pcfg.goal_source == "prototype") else None
-    )
-    encoder_obs_key = enc_cfg.obs_key if enc_cfg is not None else None
-    if encoder is not None:
-        encoder.to(device)  # z_t is cached on the device (OutcomeEmbeddingTransform follows it)
-    if encoder is not None and enc_cfg.embed_dim != pcfg.goal_dim:
-        raise ValueError(
-            f"the encoder's embed_dim is {enc_cfg.embed_dim} but the policy's goal_dim is "
-            f"{pcfg.goal_dim}: set policy goal_dim={enc_cfg.embed_dim}."
-        )
-    table = _goal_table(cfg, tasks, encoder)
-    goal = _goal_transform(pcfg, table, cfg.seed)
-    frames = _prepare_frames(
-        cfg, by_task, encoder if pcfg.needs_z_t else None, encoder_obs_key, goal
-    )
-    all_frames = torch.cat(frames)
-    # the cloud's axes are fitted over every point of every frame; a cloud flattened onto a
-    # plane (a bad crop) is refused by name rather than left unscaled
-    normalizer = ObsActionNormalizer().fit(
-        all_frames, pcfg.normalized_keys, require_range=("point_cloud",)
-    )
-    history = list(pcfg.obs_keys) + (["z_t"] if pcfg.needs_z_t else [])
-    buffer = ChunkWindowBuffer(
-        frames,
-        obs_keys=history,
-        horizon=pcfg.horizon,
-        n_obs_steps=pcfg.n_obs_steps,
-        anchor_keys=("task_id", "z_goal"),
+    checkpoint = start_run(
+        ctx,
+        out,
+        config=cfg.to_dict(),
+        marker="policy_config.json",
+        what="policy",
         batch_size=cfg.batch_size,
+        resume=resume,
+        overwrite=overwrite,
+    )
+    torch.manual_seed(cfg.seed)
+    stage = _PolicyStage(cfg, ctx, _load_policy_data(cfg, ctx.device))
+    settings = LoopSettings(
+        what="Stage III",
+        desc=f"Stage III ({cfg.policy.backbone}+{cfg.policy.goal})",
+        experiment_name="stage3",
+        total_steps=stage.total_steps,
+        max_minutes=cfg.max_minutes,
+        log_every=cfg.log_every,
+        checkpoint_every=cfg.checkpoint_every * stage.steps_per_epoch,
+        on_non_finite=cfg.on_non_finite,
+        logger=cfg.logger,
         seed=cfg.seed,
+        config=cfg.to_dict(),
+        may_change=_RESUME_MAY_CHANGE,
+        checkpoint_format=_CHECKPOINT_FORMAT,
+        checkpoint_version=_CHECKPOINT_FORMAT_VERSION,
+        per_rank_noise=True,
     )
-    steps_per_epoch = math.ceil(len(buffer) / cfg.batch_size)
-    total_steps = steps_per_epoch * cfg.epochs
-
-    policy, loss_module = build_policy(pcfg, normalizer)
-    policy.to(device)  # the fitted normalisers are buffers: they move with it
-    loss_module.to(device)
-    # one module for the loss (DDP all-reduces its gradients); the module itself when alone
-    train_step = ctx.wrap(TrainingStep(policy, loss_module))
-    # the fused kernel updates every tensor in one pass: 3.5x faster than the per-tensor loop
-    # for the ~170 tensors of a point-cloud policy on a CPU (benchmarks/README.md)
-    optimizer = torch.optim.AdamW(
-        policy.parameters(),
-        lr=cfg.lr,
-        weight_decay=cfg.weight_decay,
-        fused=device.type in ("cpu", "cuda"),
-    )
-    from diffusers.optimization import get_cosine_schedule_with_warmup
-
-    scheduler = get_cosine_schedule_with_warmup(optimizer, cfg.warmup_steps, total_steps)
-    ema = make_ema(policy, power=cfg.ema_power, max_decay=cfg.ema_max_decay) if cfg.ema else None
-
-    step, elapsed, evaluations, logger_state = 0, 0.0, [], None
-    ctx.seed_rank(cfg.seed)  # DDP ranks > 0 draw their own noise; rank 0 keeps this stream
-    if checkpoint_path is not None:
-        # CPU tensors in the file; load_state_dict copies them onto the modules' device, and
-        # the optimiser moves its state to its parameters' device
-        state = load_torch_file(
-            checkpoint_path,
-            what="Stage-III checkpoint",
-            fix=_BAD_CHECKPOINT,
-            format=_CHECKPOINT_FORMAT,
-            version=_CHECKPOINT_FORMAT_VERSION,
-            legacy_ok=True,
-            weights_only=False,
-        )
-        check_resumable(state["config"], cfg.to_dict(), checkpoint_path, _RESUME_MAY_CHANGE)
-        policy.load_state_dict(state["policy"])
-        if ema is not None:
-            ema.load_state_dict(state["ema"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        buffer.load_state_dict(state["buffer"])
-        set_rng_states(state, device)
-        if ctx.enabled and ctx.rank > 0:
-            ranks = state.get("rank_rng") or []
-            if len(ranks) == ctx.world_size:
-                set_rng_states(ranks[ctx.rank], device)
-            else:  # another number of processes: their streams cannot be replayed
-                ctx.seed_rank(cfg.seed + state["step"])
-        step, elapsed = state["step"], state["seconds"]
-        evaluations, logger_state = state["evaluations"], state.get("logger")
-        torchrl_logger.info(f"Resuming Stage III from step {step} ({checkpoint_path})")
-    logger = (
-        get_logger(
-            cfg.logger,
-            logger_name=str(out / "logs"),
-            experiment_name="stage3",
-            state_dict=logger_state,
-        )
-        if cfg.logger and ctx.is_main
-        else None
-    )
-
-    def eval_policy() -> GoalConditionedChunkPolicy:
-        return ema.module if ema is not None else policy
-
-    def save_checkpoint() -> None:
-        rank_rng = ctx.gather(rng_states(device)) if ctx.enabled else None  # every rank's
-        if not ctx.is_main:
-            return
-        atomic_torch_save(
-            {
-                "format": _CHECKPOINT_FORMAT,
-                "format_version": _CHECKPOINT_FORMAT_VERSION,
-                "step": step,
-                "seconds": elapsed,
-                "policy": to_cpu(policy.state_dict()),
-                "ema": None if ema is None else to_cpu(ema.state_dict()),
-                "optimizer": to_cpu(optimizer.state_dict()),
-                "scheduler": scheduler.state_dict(),
-                "buffer": buffer.state_dict(),
-                **rng_states(device),
-                "rank_rng": rank_rng,
-                "evaluations": evaluations,
-                "logger": logger.state_dict()
-                if logger is not None and hasattr(logger, "state_dict")
-                else None,
-                "config": cfg.to_dict(),
-            },
-            out / "checkpoint.pt",
-        )
-
-    def run_evaluation(epoch: int) -> None:
-        if not ctx.is_main:  # under DDP rank 0 evaluates; the others wait at the next step
-            return
-        per_task = _evaluate_tasks(
-            eval_policy(), cfg, tasks, encoder, encoder_obs_key, table, device, observation
-        )
-        successes = sum(r["successes"] for r in per_task.values())
-        episodes = sum(r["episodes"] for r in per_task.values())
-        record = {
-            "epoch": epoch,
-            "step": step,
-            "success_rate": successes / episodes,
-            "tasks": per_task,
-        }
-        evaluations.append(record)
-        if logger is not None:
-            logger.log_scalar("eval/success_rate", record["success_rate"], step=step)
-            for task, r in per_task.items():
-                logger.log_scalar(
-                    f"eval/success_rate/{task}", r["successes"] / r["episodes"], step=step
-                )
-        torchrl_logger.info(f"Stage III epoch {epoch}: success rate {record['success_rate']:.2f}")
-
-    budget = None if cfg.max_minutes is None else cfg.max_minutes * 60
-    bar = tqdm(
-        total=total_steps,
-        initial=step,
-        desc=f"Stage III ({pcfg.backbone}+{pcfg.goal})",
-        unit="step",
-        disable=not progress or not ctx.is_main,
-    )
-    start = time.perf_counter() - elapsed
-    loss_keys = None
-    skipped = skipped_in_a_row = 0
-    while step < total_steps and (budget is None or ctx.all_true(elapsed < budget)):
-        policy.train()
-        batch = buffer.sample()  # the global batch: under DDP, the same on every rank
-        shard = ctx.shard(batch)  # this rank's slice (the batch itself for one process)
-        weight = ctx.loss_weight(loss_module, batch, shard)
-        batch = shard
-        if device.type != "cpu":
-            batch = batch.to(device, non_blocking=True)  # host to device: safe without a sync
-        metrics = train_step(batch)
-        loss_keys = loss_keys or [k for k in metrics.keys() if k.startswith("loss_")]
-        total = sum(metrics[k] for k in loss_keys)
-        if ctx.enabled:
-            total = total * weight  # DDP's average over the ranks is the global batch's loss
-        finite = ctx.all_true(torch.isfinite(total))  # under DDP: every rank decides alike
-        if not finite:
-            # never update on it: a NaN step would silently corrupt the weights and the EMA
-            message = non_finite_loss_message("Stage III", step + 1, metrics, loss_keys, batch)
-            skipped_in_a_row += 1
-            if cfg.on_non_finite == "raise" or skipped_in_a_row > MAX_CONSECUTIVE_SKIPS:
-                raise FloatingPointError(message)
-            skipped += 1
-            torchrl_logger.warning(f"{message} Update skipped (on_non_finite='skip').")
-        else:
-            skipped_in_a_row = 0
-            optimizer.zero_grad(set_to_none=True)
-            total.backward()
-            optimizer.step()
-        scheduler.step()
-        if ema is not None and finite:
-            ema.update_parameters(policy)
-        step += 1
-        elapsed = time.perf_counter() - start
-        bar.update(1)
-        if step % cfg.log_every == 0 or step == 1:
-            loss_value = ctx.mean(total.detach())  # the global batch's loss under DDP
-            bar.set_postfix(loss=f"{loss_value:.4f}")
-            if logger is not None:
-                logger.log_scalar("train/loss", loss_value, step=step)
-                logger.log_scalar("train/lr", scheduler.get_last_lr()[0], step=step)
-        if step % steps_per_epoch == 0:
-            epoch = step // steps_per_epoch
-            if cfg.eval_every and epoch % cfg.eval_every == 0:
-                run_evaluation(epoch)
-            if epoch % cfg.checkpoint_every == 0:
-                save_checkpoint()
-    bar.close()
-    ctx.check_replicas(policy, "policy")  # under DDP: bitwise equal on every rank, or raise
-    if ema is not None:
-        ctx.check_replicas(ema, "EMA")
-    epoch = step // steps_per_epoch
-    if cfg.eval_every and (not evaluations or evaluations[-1]["step"] != step):
-        run_evaluation(epoch)
-    save_checkpoint()
-    evaluations = ctx.broadcast(evaluations)  # rank 0's, on every rank
+    run = run_training(stage, settings, out=out, checkpoint=checkpoint, ctx=ctx, progress=progress)
+    epoch = run.steps // stage.steps_per_epoch
+    evaluations = ctx.broadcast(stage.evaluations)  # rank 0's, on every rank
     policy_path = out / "policy.pt"
-
-    def write_outputs() -> None:
-        atomic_write_text(out / "evaluations.json", json.dumps(evaluations, indent=2))
-        _save_policy_file(
-            policy_path,
-            eval_policy(),
-            cfg,
-            tasks,
-            encoder if pcfg.needs_z_t else None,
-            enc_cfg if pcfg.needs_z_t else None,
-            table,
-            {
-                "steps": step,
-                "epochs": epoch,
-                "train_seconds": round(elapsed, 1),
-                "evaluations": evaluations,
-                "observation": observation,
-            },
-        )
-
-    ctx.run_on_main(write_outputs)  # under DDP: every rank returns once policy.pt is written
-    its = step / max(elapsed, 1e-9)
+    facts = {
+        "steps": run.steps,
+        "epochs": epoch,
+        "train_seconds": round(run.seconds, 1),
+        "evaluations": evaluations,
+        "observation": stage.data.observation,
+    }
+    # under DDP: every rank returns once policy.pt is written
+    ctx.run_on_main(_write_policy_outputs, out, stage, facts)
+    its = run.steps / max(run.seconds, 1e-9)
     torchrl_logger.info(
-        f"Stage III: {step} steps in {elapsed:.0f} s ({its:.1f} it/s) -> {policy_path}"
+        f"Stage III: {run.steps} steps in {run.seconds:.0f} s ({its:.1f} it/s) -> {policy_path}"
     )
     return PolicyTrainingResult(
         policy_path=policy_path,
-        steps=step,
+        steps=run.steps,
         epochs=epoch,
-        seconds=elapsed,
+        seconds=run.seconds,
         iterations_per_second=its,
         evaluations=evaluations,
+    )
+
+
+def _write_policy_outputs(out: Path, stage: _PolicyStage, facts: dict[str, Any]) -> None:
+    """``evaluations.json`` and the self-contained ``policy.pt`` (the EMA weights)."""
+    cfg, data = stage.cfg, stage.data
+    atomic_write_text(out / "evaluations.json", json.dumps(facts["evaluations"], indent=2))
+    z_t = cfg.policy.needs_z_t  # the frozen encoder travels with the policy only when it reads z_t
+    _save_policy_file(
+        out / "policy.pt",
+        stage.eval_policy,
+        cfg,
+        data.tasks,
+        data.encoder if z_t else None,
+        data.enc_cfg if z_t else None,
+        data.table,
+        facts,
     )

@@ -23,6 +23,7 @@ import dataclasses
 import hashlib
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -51,6 +52,7 @@ from torchrl_core.data.demonstrators import DEMONSTRATORS
 from torchrl_core.envs import TABLE_CROP_BOX, WORKSPACE_CROP_BOX
 from torchrl_core.modules import load_outcome_encoder, save_outcome_encoder
 from torchrl_core.pipeline._device import check_device_name, resolve_device
+from torchrl_core.pipeline.config_files import apply_overrides, parse_config_text
 from torchrl_core.pipeline.evaluation import check_eval_backend
 from torchrl_core.pipeline.goal_prototypes import build_prototype_bank
 from torchrl_core.pipeline.outcome_training import (
@@ -80,7 +82,7 @@ __all__ = [
     "run_study",
 ]
 
-#: the shipped study configs (``torchrl_core/configs/<name>.json``).
+#: the shipped study configs (``torchrl_core/configs/<name>.toml``).
 SHIPPED_STUDIES = (
     "quickstart",
     "cpu",
@@ -380,25 +382,28 @@ class StudyConfig:
         return asdict(self)
 
 
-def load_study_config(name_or_path: str | Path) -> StudyConfig:
-    """A shipped study (:data:`SHIPPED_STUDIES`) by name, or a JSON file.
+def load_study_config(name_or_path: str | Path, overrides: Sequence[str] = ()) -> StudyConfig:
+    """A shipped study (:data:`SHIPPED_STUDIES`) by name, or a TOML (or JSON) file, with
+    ``KEY=VALUE`` overrides applied (:func:`~torchrl_core.pipeline.config_files.apply_overrides`).
 
     Examples:
-        >>> cfg = load_study_config("quickstart")
-        >>> cfg.name, cfg.methods[:1]
-        ('quickstart', ['dp3'])
+        >>> cfg = load_study_config("quickstart", ["stage3.epochs=2", "seeds=[0, 1]"])
+        >>> cfg.name, cfg.methods[:1], cfg.stage3["epochs"], cfg.seeds
+        ('quickstart', ['dp3'], 2, [0, 1])
     """
     path = Path(name_or_path)
     if str(name_or_path) in SHIPPED_STUDIES:
-        text = resources.files("torchrl_core.configs").joinpath(f"{name_or_path}.json").read_text()
+        source = f"{name_or_path}.toml"
+        text = resources.files("torchrl_core.configs").joinpath(source).read_text()
     elif path.is_file():
-        text = path.read_text()
+        source, text = str(path), path.read_text()
     else:
         raise FileNotFoundError(
-            f"no study config {str(name_or_path)!r}: give a JSON file or one of {list(SHIPPED_STUDIES)}."
+            f"no study config {str(name_or_path)!r}: give a TOML (or JSON) file or one of "
+            f"{list(SHIPPED_STUDIES)}."
         )
-    data = json.loads(text)
-    data.pop("$comment", None)
+    data = parse_config_text(text, source)
+    data = apply_overrides(data, overrides, [f.name for f in dataclasses.fields(StudyConfig)])
     try:
         return StudyConfig(**data)
     except TypeError as err:
@@ -729,20 +734,61 @@ class _Runner:
         return PolicyConfig(backbone=backbone, goal=goal, **policy_kw)
 
     def run_cell(self, cell: StudyCell) -> list[CellResult]:
+        """Trains the cell's policy (or reads its finished result), evaluates it on the final
+        episodes of each of its tasks, and writes the cell's ``result.json``."""
         folder = self.out / "cells" / cell.folder
         result_file = folder / "result.json"
         fingerprint = self.cell_fingerprint(cell)
         if result_file.is_file():
             return self._finished_cell(cell, result_file, fingerprint)
         demos, encoder, prototypes, timings = self.shared_artefacts(cell)
+        train_cfg = self._training_config(cell, folder / "run", demos, encoder, prototypes)
+        start = time.perf_counter()
+        trained = train_policy(
+            train_cfg,
+            resume=(folder / "run" / "checkpoint.pt").is_file(),
+            overwrite=True,
+            progress=self.progress,
+        )
+        timings["stage3"] = time.perf_counter() - start
+        start = time.perf_counter()
+        cells, eval_faults = self._final_evaluation(cell, train_cfg, trained)
+        timings["evaluation"] = time.perf_counter() - start
+        record = {
+            "format": _RESULT_FORMAT,
+            "format_version": _RESULT_FORMAT_VERSION,
+            "cell": {
+                "setting": cell.setting.name,
+                "method": cell.method,
+                "tasks": cell.tasks,
+                "seed": cell.seed,
+            },
+            "cells": [c.to_dict() for c in cells],
+            "fingerprint": fingerprint,
+            "seconds": {k: round(v, 1) for k, v in timings.items()},
+            "train_iterations_per_second": round(trained.iterations_per_second, 2),
+            **({"evaluation_faults": eval_faults} if eval_faults else {}),
+        }
+        atomic_write_text(result_file, json.dumps(with_json_checksum(record), indent=2))
+        return cells
+
+    def _training_config(
+        self,
+        cell: StudyCell,
+        run_dir: Path,
+        demos: Path,
+        encoder: Path | None,
+        prototypes: Path | None,
+    ) -> PolicyTrainingConfig:
+        """The cell's Stage-III run: the study's and its setting's ``stage3`` entries."""
         s3 = {**self.cfg.stage3, **cell.setting.stage3}
         s3.pop("policy", None)
         pcfg = self.policy_config(cell)
         if encoder is not None:
             pcfg.goal_dim = load_outcome_encoder(encoder)[1].embed_dim
-        train_cfg = PolicyTrainingConfig(
+        return PolicyTrainingConfig(
             data=[str(demos)],
-            out=str(folder / "run"),
+            out=str(run_dir),
             tasks=cell.tasks,
             policy=pcfg,
             encoder=None if encoder is None else str(encoder),
@@ -750,19 +796,14 @@ class _Runner:
             seed=cell.seed,
             **({"device": self.cfg.device} | s3),
         )
-        start = time.perf_counter()
-        run_dir = folder / "run"
-        trained = train_policy(
-            train_cfg,
-            resume=(run_dir / "checkpoint.pt").is_file(),
-            overwrite=True,
-            progress=self.progress,
-        )
-        timings["stage3"] = time.perf_counter() - start
+
+    def _final_evaluation(
+        self, cell: StudyCell, train_cfg: PolicyTrainingConfig, trained: Any
+    ) -> tuple[list[CellResult], dict[str, Any]]:
+        """The final checkpoint on the final episodes of each task, with the periodic
+        evaluations of training; and the env faults met, by task."""
         bundle = load_policy(trained.policy_path, map_location=resolve_device(train_cfg.device))
-        start = time.perf_counter()
-        cells = []
-        eval_faults: dict[str, Any] = {}
+        cells, eval_faults = [], {}
         for task in bundle.tasks:
             final = bundle.evaluate(
                 task,
@@ -785,31 +826,7 @@ class _Runner:
                     final={"successes": final.successes, "episodes": final.episodes},
                 )
             )
-        timings["evaluation"] = time.perf_counter() - start
-        atomic_write_text(
-            result_file,
-            json.dumps(
-                with_json_checksum(
-                    {
-                        "format": _RESULT_FORMAT,
-                        "format_version": _RESULT_FORMAT_VERSION,
-                        "cell": {
-                            "setting": cell.setting.name,
-                            "method": cell.method,
-                            "tasks": cell.tasks,
-                            "seed": cell.seed,
-                        },
-                        "cells": [c.to_dict() for c in cells],
-                        "fingerprint": fingerprint,
-                        "seconds": {k: round(v, 1) for k, v in timings.items()},
-                        "train_iterations_per_second": round(trained.iterations_per_second, 2),
-                        **({"evaluation_faults": eval_faults} if eval_faults else {}),
-                    }
-                ),
-                indent=2,
-            ),
-        )
-        return cells
+        return cells, eval_faults
 
 
 def run_study(
@@ -842,7 +859,7 @@ def run_study(
         executor: ``None`` (default): the cells run one after the other in this process.
             Otherwise an object with ``submit(fn, *args)`` returning a job with ``result()``
             (a :mod:`concurrent.futures` executor, a submitit executor for Slurm:
-            :func:`~torchrl_core.pipeline.distributed.make_study_executor`): the shared
+            :func:`~torchrl_core.pipeline.study_executors.make_study_executor`): the shared
             demos, encoders and prototype banks are built here first, then every unfinished
             cell is submitted as one job (submitit: one job array), and the results are read
             from the cells' ``result.json``. ``out`` must be on a file system the jobs share.

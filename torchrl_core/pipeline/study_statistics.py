@@ -44,11 +44,12 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from scipy.stats import norm, trim_mean
 
 from torchrl_core.tasks import resolve_task_name
 
 if TYPE_CHECKING:
-    from torchrl_core.pipeline.results import CellResult
+    from torchrl_core.pipeline.results.records import CellResult
 
 __all__ = [
     "comparison_table",
@@ -135,8 +136,6 @@ def interquartile_mean(scores: np.ndarray) -> float:
         >>> round(interquartile_mean(np.array([[0.0, 0.2, 0.4, 1.0]])), 6)
         0.3
     """
-    from scipy.stats import trim_mean
-
     (scores,) = _check_scores(scores)
     return float(trim_mean(scores.ravel(), proportiontocut=0.25))
 
@@ -250,8 +249,6 @@ def paired_comparison(
 
 
 def _z(p: float) -> float:
-    from scipy.stats import norm
-
     return float(norm.ppf(p))
 
 
