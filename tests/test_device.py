@@ -14,6 +14,7 @@ import torch
 from conftest import tiny_stage1_config, tiny_stage3_config
 from tensordict import TensorDict
 
+from torchrl_core._io import atomic_torch_save
 from torchrl_core.cli import main as cli_main
 from torchrl_core.data import ObservationConfig, generate_task_datasets
 from torchrl_core.modules import ObsActionNormalizer, load_outcome_encoder
@@ -196,7 +197,7 @@ def _pretend_written_on_gpu(checkpoint):
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
     state["config"]["device"] = "cuda:0"
     state["cuda_rng"] = torch.zeros(16, dtype=torch.uint8)
-    torch.save(state, checkpoint)
+    atomic_torch_save(state, checkpoint)
 
 
 def test_a_gpu_checkpoint_resumes_on_cpu(stage12, tmp_path):

@@ -9,7 +9,7 @@ from tensordict import TensorDict
 
 from torchrl_core.envs import ALL_TASKS, task_id
 from torchrl_core.modules import GoalConditioning
-from torchrl_core.pipeline import load_policy, random_task_goals
+from torchrl_core.pipeline import random_task_goals
 from torchrl_core.policies import PolicyConfig, build_policy
 from torchrl_core.transforms import GoalPrototypeTransform
 
@@ -108,31 +108,3 @@ def test_random_task_goal_is_fixed_per_task_and_random_goal_is_not():
     torch.testing.assert_close(
         random_task_goals(tasks, 16, seed=3)[task_id("reach-v3")], table[task_id("reach-v3")]
     )
-
-
-def test_version_1_policy_file_reads_text_as_text_only(tmp_path):
-    from torchrl_core._io import atomic_torch_save
-    from torchrl_core.pipeline.policy_training import POLICY_FORMAT
-
-    old = PolicyConfig(obs="state", goal="text_only", goal_dim=384)
-    policy, _ = build_policy(old)
-    stored = {**old.to_dict(), "goal": "text"}  # version 1 called [obs; e_text] "text"
-    del stored["task_identity"]  # a field version 1 did not have
-    path = tmp_path / "policy.pt"
-    atomic_torch_save(
-        {
-            "format": POLICY_FORMAT,
-            "format_version": 1,
-            "policy_config": stored,
-            "state_dict": policy.state_dict(),
-            "tasks": ["reach-v3"],
-            "encoder": None,
-            "goal_table": {task_id("reach-v3"): torch.zeros(384)},
-            "seed": 0,
-        },
-        path,
-    )
-    bundle = load_policy(path)
-    assert bundle.config.goal == "text_only" and not bundle.config.needs_z_t
-    td = _state_batch(bundle.config)
-    torch.testing.assert_close(bundle.policy.condition(td), policy.condition(td))

@@ -80,7 +80,6 @@ def warnings_logged():
     handler = _Records()
     logger = logging.getLogger("torchrl")
     logger.addHandler(handler)
-    _io._warned_unverified.clear()
     yield handler.messages
     logger.removeHandler(handler)
 
@@ -461,15 +460,20 @@ def test_study_results_are_refused_when_unreadable(tmp_path):
     path.write_text(json.dumps({"cells": []}))
     with pytest.raises(IntegrityError, match="lacks 'cells' / 'seconds'"):
         _read_cell_result(path)
-    legacy = {"cells": [], "seconds": {}}  # written before results carried a format
-    path.write_text(json.dumps(legacy))
-    assert _read_cell_result(path) == legacy
+    path.write_text(json.dumps({"cells": [], "seconds": {}}))  # no format, no checksum
+    with pytest.raises(IntegrityError, match="has format None"):
+        _read_cell_result(path)
 
 
 def test_study_results_that_were_edited_are_refused(tmp_path, monkeypatch):
     cell = {"task": "reach-v3", "method": "mp1", "seed": 0, "evaluations": []}
     record = with_json_checksum(
-        {"cells": [cell | {"final": {"successes": 41, "episodes": 100}}], "seconds": {"x": 1.5}}
+        {
+            "format": "torchrl_core.study_cell_result",
+            "format_version": 1,
+            "cells": [cell | {"final": {"successes": 41, "episodes": 100}}],
+            "seconds": {"x": 1.5},
+        }
     )
     path = tmp_path / "result.json"
     path.write_text(json.dumps(record, indent=2))
@@ -493,7 +497,6 @@ def test_other_format_versions_are_refused(artefacts, tmp_path):
     for kind, load, version, match in (
         ("encoder", load_outcome_encoder, 2, "format_version 2.*train-encoder"),
         ("prototypes", GoalPrototypeBank.load, 2, "format_version 2.*build-prototypes"),
-        # policy files are at version 2 (goal "text" with z_t); version 1 is still read
         ("policy", load_policy, 3, "format version 3.*train-policy"),
     ):
         payload = torch.load(artefacts[kind], weights_only=False)
@@ -533,40 +536,39 @@ def test_other_format_versions_are_refused(artefacts, tmp_path):
         _read_cell_result(result)
 
 
-# -- files written before checksums existed -----------------------------------------------------
+# -- files without checksums -------------------------------------------------------------------
 
 
-def test_files_without_checksums_still_load(artefacts, tmp_path, warnings_logged):
-    # torch files saved by a plain torch.save (what older torchrl_core wrote)
+def test_files_without_checksums_are_refused(artefacts, tmp_path):
+    """Version 0.1 reads only the files it writes: a plain torch.save, a dataset without its
+    "integrity" entry, a result or checkpoint without format are refused, naming the file."""
     for kind, load in (
         ("encoder", load_outcome_encoder),
         ("prototypes", GoalPrototypeBank.load),
         ("policy", load_policy),
     ):
-        legacy = tmp_path / f"{kind}.pt"
-        torch.save(torch.load(artefacts[kind], weights_only=False), legacy)
-        assert not verify_torch_file(legacy)
-        load(legacy)
-    assert sum("carries no checksum" in m for m in warnings_logged) == 3
-    # a dataset without its "integrity" entry
+        plain = tmp_path / f"{kind}.pt"
+        torch.save(torch.load(artefacts[kind], weights_only=False), plain)
+        with pytest.raises(IntegrityError, match=rf"{kind}.pt' carries no checksum"):
+            load(plain)
     path = _copy(artefacts["dataset"], tmp_path / "robot")
     meta = json.loads((path / "metadata.json").read_text())
     del meta["integrity"]
     (path / "metadata.json").write_text(json.dumps(meta))
-    assert not verify_demo_dataset(path)
-    assert DemoDataset(path).num_episodes == meta["num_episodes"]
-    assert any("demo dataset" in m and "no checksum" in m for m in warnings_logged)
-    # a Stage-I checkpoint with neither format nor checksum resumes
+    with pytest.raises(DatasetIntegrityError, match="records no checksums"):
+        DemoDataset(path)
+    with pytest.raises(DatasetIntegrityError, match="records no checksums"):
+        verify_demo_dataset(path)
+    record = tmp_path / "result.json"
+    record.write_text(json.dumps({"cells": [], "seconds": {}}))
+    with pytest.raises(IntegrityError, match="has format None"):
+        _read_cell_result(record)
     run = _copy(artefacts["stage1"], tmp_path / "stage1")
     state = torch.load(run / "checkpoint.pt", weights_only=False)
     del state["format"], state["format_version"]
-    state["config"]["out"] = str(run)  # the copy resumes in its own folder
-    torch.save(state, run / "checkpoint.pt")
-    resumed = train_outcome_encoder(
-        _stage1_cfg(artefacts["demos"], run, max_steps=6), resume=True, progress=False
-    )
-    assert resumed.steps == 6
-    assert any("carries no format version" in m for m in warnings_logged)
+    atomic_torch_save(state, run / "checkpoint.pt")
+    with pytest.raises(IntegrityError, match="has format None"):
+        train_outcome_encoder(_stage1_cfg(artefacts["demos"], run), resume=True, progress=False)
 
 
 def test_checksum_is_invisible_to_plain_torch_load(artefacts):

@@ -11,6 +11,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from torchrl_core._io import atomic_torch_save
 from torchrl_core.modules import (
     ENCODER_PRESETS,
     OutcomeEncoder,
@@ -250,23 +251,23 @@ def test_save_load_round_trip(tmp_path):
 def test_load_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="no outcome-encoder checkpoint"):
         load_outcome_encoder(tmp_path / "missing.pt")
-    torch.save({"format": "something.else", "state_dict": {}}, tmp_path / "other.pt")
+    atomic_torch_save({"format": "something.else", "state_dict": {}}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="not an outcome-encoder checkpoint"):
         load_outcome_encoder(tmp_path / "other.pt")
-    torch.save([1, 2, 3], tmp_path / "list.pt")
+    atomic_torch_save([1, 2, 3], tmp_path / "list.pt")
     with pytest.raises(ValueError, match="not an outcome-encoder checkpoint"):
         load_outcome_encoder(tmp_path / "list.pt")
     (tmp_path / "text.pt").write_text("hello")
-    with pytest.raises(ValueError, match="not a readable torch checkpoint"):
+    with pytest.raises(ValueError, match="carries no checksum"):
         load_outcome_encoder(tmp_path / "text.pt")
     cfg = OutcomeEncoderConfig(**SMALL)
     path = save_outcome_encoder(tmp_path / "ok.pt", cfg.build_encoder(), cfg)
     payload = torch.load(path, weights_only=True)
-    torch.save({**payload, "format_version": 2}, tmp_path / "v2.pt")
+    atomic_torch_save({**payload, "format_version": 2}, tmp_path / "v2.pt")
     with pytest.raises(ValueError, match="format_version 2"):
         load_outcome_encoder(tmp_path / "v2.pt")
     payload["state_dict"]["projection.bias"] += 1.0
-    torch.save(payload, tmp_path / "edited.pt")
+    atomic_torch_save(payload, tmp_path / "edited.pt")
     with pytest.raises(ValueError, match="fingerprint"):
         load_outcome_encoder(tmp_path / "edited.pt")
 

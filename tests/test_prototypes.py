@@ -9,6 +9,7 @@ import torch
 import torch.nn.functional as F
 from torchrl import torchrl_logger
 
+from torchrl_core._io import atomic_torch_save
 from torchrl_core.cli import main
 from torchrl_core.data import (
     DemoDataset,
@@ -254,17 +255,17 @@ def test_bank_load_rejects_other_files(bank, tmp_path):
         GoalPrototypeBank.load(tmp_path / "missing.pt")
     garbage = tmp_path / "garbage.pt"
     garbage.write_bytes(b"not a torch file")
-    with pytest.raises(ValueError, match="not a readable torch file"):
+    with pytest.raises(ValueError, match="carries no checksum"):
         GoalPrototypeBank.load(garbage)
     other = tmp_path / "other.pt"
-    torch.save({"format": "torchrl_core.outcome_encoder", "format_version": 1}, other)
+    atomic_torch_save({"format": "torchrl_core.outcome_encoder", "format_version": 1}, other)
     with pytest.raises(ValueError, match="not a goal-prototype bank"):
         GoalPrototypeBank.load(other)
     with pytest.raises(FileExistsError, match="not a goal-prototype bank"):
         bank.save(other, overwrite=True)  # never replaces something else
     future = bank.save(tmp_path / "future.pt")
     payload = torch.load(future, weights_only=True)
-    torch.save({**payload, "format_version": 2}, future)
+    atomic_torch_save({**payload, "format_version": 2}, future)
     with pytest.raises(ValueError, match="format_version 2"):
         GoalPrototypeBank.load(future)
 

@@ -294,11 +294,6 @@ def test_ablation_shares_the_main_study_folder(tmp_path):
     run_study(StudyConfig(**(TINY | {"methods": ["mp1+core"]})), out, progress=False)
     baseline = out / "cells" / "default" / "mp1+core" / "reach-v3" / "seed0" / "result.json"
     mtime = baseline.stat().st_mtime_ns
-    # results written before cells carried a fingerprint are matched through config.json
-    record = json.loads(baseline.read_text())
-    del record["fingerprint"], record["sha256"]  # such results carried no checksum either
-    baseline.write_text(json.dumps(record))
-    mtime = baseline.stat().st_mtime_ns
 
     ablation = StudyConfig(
         **TINY

@@ -20,10 +20,8 @@ Torch files (encoders, prototype banks, policies, training checkpoints)
     and checks ``format`` / ``format_version``.
 
 Files without a checksum
-    Files written before checksums existed (or by a plain :func:`torch.save`) still load: a
-    warning is logged once per file and nothing is verified. A damaged file can only fall into
-    that path if the damage erases the checksum's name from the archive's comment and leaves
-    the comment unreadable, which one damaged byte cannot do.
+    are refused: every torch file this package reads is one it wrote (a plain
+    :func:`torch.save` has no checksum, and version 0.1 has no older files to read).
 
 JSON records (a study cell's ``result.json``)
     :func:`with_json_checksum` adds ``"sha256"``: the SHA-256 of the record's canonical JSON (keys
@@ -72,7 +70,6 @@ __all__ = [
     "verification_enabled",
     "json_checksum",
     "verify_json_checksum",
-    "verify_or_warn",
     "verify_torch_file",
     "with_json_checksum",
 ]
@@ -83,7 +80,6 @@ SKIP_VERIFY_ENV = "TORCHRL_CORE_SKIP_VERIFY"
 STALE_TEMP_SECONDS = 3600.0
 _CHUNK = 8 << 20
 _ZIP_MAGIC = b"PK\x03\x04"
-_warned_unverified: set[str] = set()
 
 
 class IntegrityError(ValueError):
@@ -325,46 +321,29 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike, *, checksum: bool = Tru
     return atomic_write(path, write)
 
 
-def _mentions_checksum(f: Any) -> bool:
-    """Whether the checksum's name occurs in the file's last 64 KiB (where the comment is)."""
-    f.seek(0, os.SEEK_END)
-    f.seek(max(0, f.tell() - 22 - 0xFFFF))
-    return CHECKSUM_KEY.encode() in f.read()
-
-
 def _problem(path: Path, what: str, problem: str, fix: str) -> IntegrityError:
     return IntegrityError(f"{what} {str(path)!r} {problem}. {fix}".rstrip())
 
 
-def _warn_unverified(
-    path: Path, what: str, by: str = "an older torchrl_core or a plain torch.save"
-) -> None:
-    """Logs, once per file and process, that a file without a checksum was loaded unchecked."""
-    key = str(Path(path).resolve())
-    if key not in _warned_unverified:
-        _warned_unverified.add(key)
-        torchrl_logger.warning(
-            f"{what} {str(path)!r} carries no checksum (written by {by}): loaded without "
-            "verification."
-        )
-
-
-def verify_torch_file(path: str | os.PathLike, *, what: str = "torch file", fix: str = "") -> bool:
+def verify_torch_file(
+    path: str | os.PathLike, *, what: str = "torch file", fix: str = "", verify: bool = True
+) -> bool:
     """Checks a torch file against the checksum :func:`atomic_torch_save` stored in it.
 
     Args:
         path: the file.
         what: how to name it in messages (``"policy file"``, ``"Stage III checkpoint"``).
         fix: what the user should do about a bad file, appended to the error message.
+        verify: ``False`` (or ``TORCHRL_CORE_SKIP_VERIFY=1``) skips the check.
 
     Returns:
-        ``True`` when the checksum matches; ``False`` when the file carries none (an older file,
-        a plain :func:`torch.save`, or not a zip archive at all: :func:`torch.load` decides).
+        ``True`` when the checksum matches; ``False`` when verification is off.
 
     Raises:
         FileNotFoundError: no file at ``path``.
-        IntegrityError: the file is truncated (e.g. left by a killed writer) or its bytes do not
-            match its checksum.
+        IntegrityError: the file carries no checksum (a plain :func:`torch.save`, or not a torch
+            file at all), is truncated (e.g. left by a killed writer) or its bytes do not match
+            its checksum.
 
     Examples:
         >>> import os, tempfile
@@ -378,13 +357,21 @@ def verify_torch_file(path: str | os.PathLike, *, what: str = "torch file", fix:
         Traceback (most recent call last):
         ...
         torchrl_core._io.IntegrityError: torch file '...half.pt' is incomplete or corrupt ...
-        >>> torch.save({"w": 1}, path)  # a plain torch.save: nothing to verify
-        >>> verify_torch_file(path)
-        False
+        >>> torch.save({"w": 1}, path)  # a plain torch.save: no checksum
+        >>> verify_torch_file(path)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchrl_core._io.IntegrityError: torch file '...w.pt' carries no checksum: ...
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no {what} at {str(path)!r}.")
+    if not verification_enabled(verify):
+        return False
+    unsigned = (
+        "carries no checksum: it was not written by torchrl_core (a plain torch.save, another "
+        "program) or its end was damaged"
+    )
     with open(path, "rb") as f:
         magic = f.read(4)
         try:
@@ -392,8 +379,8 @@ def verify_torch_file(path: str | os.PathLike, *, what: str = "torch file", fix:
                 infos, covered_actual = archive.infolist(), archive.start_dir
                 comment = archive.comment
         except Exception as err:  # BadZipFile, EOFError, struct.error, UnicodeDecodeError...
-            if magic != _ZIP_MAGIC:
-                return False  # not a zip archive: a legacy torch file, or garbage (torch decides)
+            if magic != _ZIP_MAGIC:  # not a zip archive: not a torch file of this package
+                raise _problem(path, what, unsigned, fix) from err
             raise _problem(
                 path,
                 what,
@@ -405,12 +392,12 @@ def verify_torch_file(path: str | os.PathLike, *, what: str = "torch file", fix:
             record = json.loads(comment)[CHECKSUM_KEY]
             covered, expected = int(record["covered_bytes"]), str(record["digest"])
             algorithm, scheme = record.get("algorithm"), record.get("scheme")
-        except Exception as err:  # no comment, or a damaged one (torch.save writes none)
-            if comment or _mentions_checksum(f):
+        except Exception as err:  # no comment (torch.save writes none), or a damaged one
+            if comment:
                 raise _problem(
                     path, what, f"is corrupt: its checksum cannot be read ({err!r})", fix
                 ) from err
-            return False
+            raise _problem(path, what, unsigned, fix) from err
         if algorithm != "sha256" or scheme != _CHECKSUM_SCHEME:
             raise _problem(
                 path,
@@ -443,30 +430,6 @@ def verify_torch_file(path: str | os.PathLike, *, what: str = "torch file", fix:
     return True
 
 
-def verify_or_warn(
-    path: str | os.PathLike, *, what: str = "torch file", fix: str = "", verify: bool = True
-) -> bool:
-    """:func:`verify_torch_file`, with a logged warning (once) for a file without a checksum.
-
-    Does nothing when verification is off (``verify=False`` or ``TORCHRL_CORE_SKIP_VERIFY=1``).
-
-    Returns:
-        Whether the file was verified.
-
-    Examples:
-        >>> import os, tempfile
-        >>> path = atomic_torch_save({"a": 1}, os.path.join(tempfile.mkdtemp(), "a.pt"))
-        >>> verify_or_warn(path), verify_or_warn(path, verify=False)
-        (True, False)
-    """
-    if not verification_enabled(verify):
-        return False
-    if verify_torch_file(path, what=what, fix=fix):
-        return True
-    _warn_unverified(Path(path), what)
-    return False
-
-
 def check_format(
     payload: Any,
     path: str | os.PathLike,
@@ -475,7 +438,6 @@ def check_format(
     version: int,
     what: str,
     fix: str = "",
-    legacy_ok: bool = False,
 ) -> None:
     """Refuses a loaded file whose ``"format"`` / ``"format_version"`` are not the expected ones.
 
@@ -486,8 +448,6 @@ def check_format(
         version: the version this code reads.
         what: how to name the file in messages.
         fix: what to do about a refused file, appended to the message.
-        legacy_ok: accept a dict with neither entry (files of this kind written before they
-            carried a format), with a logged warning.
 
     Raises:
         IntegrityError: another format, or another version.
@@ -502,13 +462,6 @@ def check_format(
         torchrl_core._io.IntegrityError: file 'f.pt' has format_version 2; this torchrl_core reads version 1 only. Regenerate it.
     """
     path = Path(path)
-    if isinstance(payload, Mapping) and "format" not in payload and "format_version" not in payload:
-        if legacy_ok:
-            torchrl_logger.warning(
-                f"{what} {str(path)!r} carries no format version (written by an older "
-                f"torchrl_core): read as version {version}."
-            )
-            return
     found = payload.get("format") if isinstance(payload, Mapping) else type(payload).__name__
     if found != format:
         raise _problem(path, what, f"has format {found!r}, expected {format!r}", fix)
@@ -529,7 +482,6 @@ def load_torch_file(
     fix: str = "",
     format: str | None = None,
     version: int | None = None,
-    legacy_ok: bool = False,
     map_location: Any = "cpu",
     weights_only: bool = True,
     verify: bool = True,
@@ -541,11 +493,9 @@ def load_torch_file(
 
     Keyword Args:
         what, fix: how to name the file and what to do about a bad one, in messages.
-        format, version, legacy_ok: as in :func:`check_format` (not checked when ``format`` is
-            ``None``).
+        format, version: as in :func:`check_format` (not checked when ``format`` is ``None``).
         map_location, weights_only: as in :func:`torch.load`.
-        verify: check the checksum (see :func:`verification_enabled`); a file without one is
-            loaded with a warning.
+        verify: check the checksum (see :func:`verification_enabled`).
 
     Raises:
         FileNotFoundError: no file at ``path``.
@@ -567,7 +517,7 @@ def load_torch_file(
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no {what} at {str(path)!r}.")
-    verify_or_warn(path, what=what, fix=fix, verify=verify)
+    verify_torch_file(path, what=what, fix=fix, verify=verify)  # before anything is unpickled
     try:
         payload = torch.load(path, map_location=map_location, weights_only=weights_only)
     except Exception as err:  # garbage raises UnpicklingError, EOFError, RuntimeError, KeyError...
@@ -582,7 +532,6 @@ def load_torch_file(
             version=version,
             what=what,
             fix=fix,
-            legacy_ok=legacy_ok,
         )
     return payload
 
@@ -664,14 +613,13 @@ def with_json_checksum(record: Mapping[str, Any]) -> dict[str, Any]:
 def verify_json_checksum(
     record: Mapping[str, Any], path: str | os.PathLike, *, what: str, fix: str = ""
 ) -> bool:
-    """Checks a loaded JSON record's ``"sha256"``; a record without one loads with a warning.
+    """Checks a loaded JSON record's ``"sha256"``.
 
     Returns:
-        ``True`` when verified; ``False`` when the record carries no checksum (older files) or
-        verification is off (``TORCHRL_CORE_SKIP_VERIFY=1``).
+        ``True`` when verified; ``False`` when verification is off (``TORCHRL_CORE_SKIP_VERIFY=1``).
 
     Raises:
-        IntegrityError: the record was changed after it was written.
+        IntegrityError: the record carries no checksum, or was changed after it was written.
 
     Examples:
         >>> record = with_json_checksum({"successes": 3})
@@ -683,8 +631,7 @@ def verify_json_checksum(
     """
     path = Path(path)
     if "sha256" not in record:
-        _warn_unverified(path, what, by="an older torchrl_core")
-        return False
+        raise _problem(path, what, "carries no checksum: it was not written by torchrl_core", fix)
     if not verification_enabled():
         return False
     if record["sha256"] != json_checksum(record):

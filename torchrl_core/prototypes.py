@@ -32,7 +32,7 @@ import torch
 from torch import nn
 from torchrl import torchrl_logger
 
-from torchrl_core._io import atomic_torch_save, verify_or_warn
+from torchrl_core._io import atomic_torch_save, verify_torch_file
 from torchrl_core._validation import (
     check_int,
     check_tensor,
@@ -144,10 +144,6 @@ def _check_embeddings(embeddings: Any) -> torch.Tensor:
     return embeddings
 
 
-def _check_int(name: str, value: Any, minimum: int = 1) -> int:
-    return check_int(value, name, minimum=minimum)
-
-
 def _normalise(v: torch.Tensor, what: str) -> torch.Tensor:
     norm = v.norm(dim=-1, keepdim=True)
     if bool((norm.double() < _NORM_EPS).any()):  # in float64: 1e-12 is 0 in float16
@@ -203,11 +199,11 @@ def fit_goal_prototype(
     x = _check_embeddings(embeddings)
     if not isinstance(method, str) or method not in PROTOTYPE_METHODS:
         raise ValueError(f"unknown method {method!r}; accepted values: {PROTOTYPE_METHODS}.")
-    _check_int("seed", seed, minimum=0)
+    check_int(seed, "seed", minimum=0)
     if seed > _MAX_SEED:  # scikit-learn's random_state range
         raise ValueError(f"seed must be an integer in [0, {_MAX_SEED}], got {seed}.")
     if n_init != "auto":
-        _check_int("n_init", n_init)
+        check_int(n_init, "n_init", minimum=1)
     n = x.shape[0]
     if method == "mean":
         proto = _normalise(x.mean(0), "the mean of the embeddings")
@@ -216,8 +212,8 @@ def fit_goal_prototype(
         index = int(torch.randint(n, (1,), generator=torch.Generator().manual_seed(seed)))
         proto = _normalise(x[index], f"embedding {index}")
         return GoalPrototypeFit(proto, proto[None], (1,), (index,), method, 1, 1)
-    _check_int("num_clusters", num_clusters)
-    _check_int("top_k", top_k)
+    check_int(num_clusters, "num_clusters", minimum=1)
+    check_int(top_k, "top_k", minimum=1)
     if num_clusters > n:
         raise ValueError(
             f"num_clusters K={num_clusters} is larger than the number of embeddings N={n}; "
@@ -605,7 +601,7 @@ _REBUILD = "Delete it and build it again (`torchrl-core build-prototypes`)."
 def _read_bank_file(path: Path, map_location: Any = "cpu") -> dict[str, Any]:
     if not path.is_file():
         raise FileNotFoundError(f"no goal-prototype file at {str(path)!r}.")
-    verify_or_warn(path, what="goal-prototype file", fix=_REBUILD)  # before unpickling
+    verify_torch_file(path, what="goal-prototype file", fix=_REBUILD)  # before unpickling
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # garbage raises UnpicklingError, EOFError, RuntimeError...

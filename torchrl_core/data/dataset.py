@@ -19,8 +19,7 @@ system allows (Linux ``renameat2``), so the path always holds the old or the new
 Integrity: ``metadata.json`` records the size and SHA-256 of every file under ``data/`` and a
 SHA-256 of its own content (``"integrity"``). :func:`read_metadata` checks the latter (cheap);
 :class:`DemoDataset` and :func:`verify_demo_dataset` check every file (about 0.2 s per 100 MB;
-``verify=False`` or ``TORCHRL_CORE_SKIP_VERIFY=1`` skips it). Datasets written before checksums
-existed load with a logged warning.
+``verify=False`` or ``TORCHRL_CORE_SKIP_VERIFY=1`` skips it). A dataset without them is refused.
 """
 
 from __future__ import annotations
@@ -45,7 +44,6 @@ from torchrl.envs.transforms import Transform
 import torchrl_core
 from torchrl_core._io import (
     IntegrityError,
-    _warn_unverified,
     exchange_paths,
     fsync_dir,
     remove_stale_temporaries,
@@ -151,7 +149,7 @@ def read_metadata(path: str | os.PathLike, *, verify: bool = True) -> dict[str, 
 
     Keyword Args:
         verify: check the metadata against the SHA-256 it records (the data files are checked by
-            :func:`verify_demo_dataset`); datasets written before checksums existed have none.
+            :func:`verify_demo_dataset`).
 
     Returns:
         The metadata, with the ``"format"`` and ``"format_version"`` entries.
@@ -159,7 +157,7 @@ def read_metadata(path: str | os.PathLike, *, verify: bool = True) -> dict[str, 
     Raises:
         FileNotFoundError: the path does not exist.
         DatasetFormatError: the path holds something else, or another format version.
-        DatasetIntegrityError: the metadata does not match its recorded checksum.
+        DatasetIntegrityError: the metadata records no checksum, or does not match it.
 
     Examples:
         >>> import shutil, tempfile
@@ -203,7 +201,12 @@ def read_metadata(path: str | os.PathLike, *, verify: bool = True) -> dict[str, 
             f"{FORMAT_VERSION} only. Regenerate it with `torchrl-core generate ... --overwrite`."
         )
     integrity = meta.get(_INTEGRITY)
-    if integrity is not None and verification_enabled(verify):
+    if verification_enabled(verify):
+        if integrity is None:
+            raise DatasetIntegrityError(
+                f"{meta_file} records no checksums: the dataset was not written by "
+                f"torchrl_core's write_demo_dataset. {_REGENERATE}"
+            )
         try:
             expected = integrity["metadata_sha256"]
             actual = _metadata_digest(meta)
@@ -226,12 +229,12 @@ def verify_demo_dataset(path: str | os.PathLike) -> bool:
     Reads each file once (about 0.2 s per 100 MB). :class:`DemoDataset` calls it on load.
 
     Returns:
-        ``True`` when every file matches; ``False`` for a dataset written before checksums
-        existed (nothing to check).
+        ``True`` when every file matches.
 
     Raises:
         FileNotFoundError, DatasetFormatError: as in :func:`read_metadata`.
-        DatasetIntegrityError: a file is missing, has another size or other bytes.
+        DatasetIntegrityError: the metadata records no checksums (not written by
+            :func:`write_demo_dataset`), or a file is missing, has another size or other bytes.
 
     Examples:
         >>> import shutil, tempfile
@@ -251,7 +254,10 @@ def verify_demo_dataset(path: str | os.PathLike) -> bool:
     meta = read_metadata(path)
     integrity = meta.get(_INTEGRITY)
     if integrity is None:
-        return False
+        raise DatasetIntegrityError(
+            f"{path / _METADATA} records no checksums: the dataset was not written by "
+            f"torchrl_core's write_demo_dataset. {_REGENERATE}"
+        )
     files = integrity.get("files")
     if integrity.get("algorithm") != "sha256" or not isinstance(files, dict):
         raise DatasetIntegrityError(
@@ -455,8 +461,7 @@ class DemoDataset(BaseDatasetExperienceReplay):
         transform: a TorchRL transform applied at sample time.
         verify: check every file against the checksums of its metadata first
             (:func:`verify_demo_dataset`, about 0.2 s per 100 MB); ``False`` (or the environment
-            variable ``TORCHRL_CORE_SKIP_VERIFY=1``) skips it. Datasets written before checksums
-            existed load with a logged warning.
+            variable ``TORCHRL_CORE_SKIP_VERIFY=1``) skips it.
 
     Raises:
         FileNotFoundError, DatasetFormatError: as in :func:`read_metadata`.
@@ -495,8 +500,8 @@ class DemoDataset(BaseDatasetExperienceReplay):
     ) -> None:
         self.root = _as_path(path)
         self.metadata = read_metadata(self.root, verify=verify)
-        if verification_enabled(verify) and not verify_demo_dataset(self.root):
-            _warn_unverified(self.root, "demo dataset", by="an older torchrl_core")
+        if verification_enabled(verify):
+            verify_demo_dataset(self.root)
         try:
             steps = TensorDict.load_memmap(self.data_path)
         except (OSError, ValueError, KeyError, RuntimeError) as err:  # e.g. data/meta.json lost

@@ -20,6 +20,7 @@ in seed order, so the kept episodes are bitwise the ones the serial backend keep
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import multiprocessing as mp
@@ -38,7 +39,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl import torchrl_logger
 from tqdm.auto import tqdm
 
-from torchrl_core._ray import _import_ray
+from torchrl_core._ray import _import_ray, ordered_actor_map
 from torchrl_core._validation import check_int
 from torchrl_core.data.dataset import (
     DEMO_KINDS,
@@ -481,12 +482,8 @@ def _generate_ray(
     ray_init_kwargs: dict[str, Any] | None,
     ray_actor_options: dict[str, Any] | None,
 ) -> None:
-    # The window of _generate_parallel over Ray actors. Each actor runs the seeds it is handed in
-    # the order it got them, so when the head of the window (the lowest seed in flight) finds its
-    # actor dead, that actor's later seeds in the window are lost too: they all go, in order, to
-    # a fresh actor, and only the head seed counts a retry (it was the one running, or the one
-    # whose result was lost with the process). Results are accepted in seed order as before, so
-    # no seed is dropped or accepted twice.
+    # The window of _generate_parallel over Ray actors (ordered_actor_map: dead actors are
+    # replaced and their seeds re-run, results accepted in seed order).
     ray = _import_ray("demo generation with backend='ray'", "backend='serial' or 'processes'")
     options = {"num_cpus": 1, **(ray_actor_options or {})}
     if not ray.is_initialized():
@@ -502,68 +499,41 @@ def _generate_ray(
             }
         )
     remote_actor = ray.remote(**options)(_RayEpisodeActor)
-    # the worker class is looked up here and handed to the actors, so that they build exactly
-    # the class this process sees (a test injects faults with a subclass)
-    worker_cls = _EpisodeWorker
     name = f"demo generation (ray) of {spec.task} {spec.kind}"
 
-    def spawn():
-        return remote_actor.remote(spec, worker_cls)
+    def on_retry(seed: int, idx: int, attempt: int, reason: str) -> None:
+        restarts.append({"seed": seed, "attempt": attempt, "reason": reason})
+        torchrl_logger.warning(
+            f"{name}: actor {idx} died running seed {seed} ({reason}); starting a new "
+            f"one and re-running its seeds (retry {attempt} of {max_retries})"
+        )
 
-    actors = [spawn() for _ in range(workers)]
-    try:
-        try:
-            ray.get([actor.pid.remote() for actor in actors])
-        except ray.exceptions.RayError as err:
-            raise RuntimeError(
-                f"{name}: the actors could not build their env and demonstrator (is "
-                "torchrl_core installed where Ray runs them?)"
-            ) from err
-        window: deque[list[Any]] = deque()  # [seed, actor index, object ref], in seed order
-        deaths: dict[int, int] = {}
-        while True:
-            while len(window) < 2 * workers:
-                seed = next(candidates, None)
-                if seed is None:
-                    break
-                load = [0] * workers
-                for _, idx, _ in window:
-                    load[idx] += 1
-                idx = load.index(min(load))
-                window.append([seed, idx, actors[idx].run.remote(seed)])
-            if not window:
-                return
-            seed, idx, ref = window[0]
-            try:
-                result = ray.get(ref)
-            except (ray.exceptions.RayActorError, ray.exceptions.WorkerCrashedError) as err:
-                deaths[seed] = deaths.get(seed, 0) + 1
-                reason = f"{type(err).__name__}: {str(err).strip().splitlines()[0][:200]}"
-                if deaths[seed] > max_retries:
-                    raise RuntimeError(
-                        f"{name}: the actor running seed {seed} died {deaths[seed]} time(s) "
-                        f"(max_retries={max_retries}); last: {reason}"
-                    ) from err
-                restarts.append({"seed": seed, "attempt": deaths[seed], "reason": reason})
-                torchrl_logger.warning(
-                    f"{name}: actor {idx} died running seed {seed} ({reason}); starting a new "
-                    f"one and re-running its seeds (retry {deaths[seed]} of {max_retries})"
-                )
-                ray.kill(actors[idx], no_restart=True)
-                actors[idx] = spawn()
-                for entry in window:
-                    if entry[1] == idx:
-                        entry[2] = actors[idx].run.remote(entry[0])
-                continue
-            except ray.exceptions.RayTaskError as err:  # the episode raised: not a lost actor
-                raise RuntimeError(f"{name}: seed {seed} raised in actor {idx}") from err
-            window.popleft()
+    def give_up(seed: int, reason: str, err: BaseException) -> None:
+        raise RuntimeError(
+            f"{name}: the actor running seed {seed} died {max_retries + 1} time(s) "
+            f"(max_retries={max_retries}); last: {reason}"
+        ) from err
+
+    # the worker class is looked up here and handed to the actors, so that they build exactly
+    # the class this process sees (a test injects faults with a subclass)
+    results = ordered_actor_map(
+        ray,
+        remote_actor,
+        (spec, _EpisodeWorker),
+        candidates,
+        workers=workers,
+        max_retries=max_retries,
+        name=name,
+        ready="pid",
+        give_up=give_up,
+        on_retry=on_retry,
+    )
+    # results in seed order, as one process would keep them; closing the map kills the actors
+    with contextlib.closing(results):
+        for _, result in results:
             accept(result)
             if num_kept() == spec.num_episodes:
                 return
-    finally:
-        for actor in actors:
-            ray.kill(actor, no_restart=True)
 
 
 def generate_demo_dataset(

@@ -24,7 +24,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import MLP
 
-from torchrl_core._io import atomic_torch_save, verify_or_warn
+from torchrl_core._io import atomic_torch_save, verify_torch_file
 from torchrl_core._validation import check_int
 from torchrl_core.modules.encoders import PointNetEncoder, StateEncoder
 from torchrl_core.modules.normalization import RangeNormalizer
@@ -233,8 +233,7 @@ class OutcomeEncoderConfig:
             prefix is its own FPS subset), a smaller one refused; ``None`` reads any size.
         normalize_input: give the encoder an input normaliser (per point axis, or per state
             entry), fitted on the Stage-I demos before training (the ``cpu`` and ``paper``
-            presets do, as the authors' release and DP3 normalise clouds; older encoders,
-            saved without one, load as they were).
+            presets do, as the authors' release and DP3 normalise clouds).
 
     Examples:
         >>> cfg = OutcomeEncoderConfig(hidden_dims=(32, 64, 128), feature_dim=128)
@@ -488,7 +487,7 @@ _RETRAIN = "Delete it and train it again (`torchrl-core train-encoder`)."
 def _read_checkpoint(path: Path, map_location: Any) -> dict[str, Any]:
     if not path.is_file():
         raise FileNotFoundError(f"no outcome-encoder checkpoint at {str(path)!r}.")
-    verify_or_warn(path, what="outcome-encoder checkpoint", fix=_RETRAIN)  # before unpickling
+    verify_torch_file(path, what="outcome-encoder checkpoint", fix=_RETRAIN)  # before unpickling
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # garbage raises UnpicklingError, KeyError, EOFError, RuntimeError...

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -13,6 +12,7 @@ from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torch import nn
 
+from torchrl_core._validation import check_number
 from torchrl_core.objectives._base import _as_module, _OutcomeLoss, _prefixed
 from torchrl_core.objectives.terminal_classification import TerminalClassificationLoss
 from torchrl_core.objectives.terminal_nce import TerminalNCELoss
@@ -44,14 +44,6 @@ _TERM_KEYS = {
     "step_embedding": "embedding",
     "is_terminal": "is_terminal",
 }
-
-
-def _check_weight(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise TypeError(f"{name} must be a float, got {value!r}.")
-    if not (math.isfinite(value) and value >= 0):
-        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}.")
-    return float(value)
 
 
 class OutcomeRepresentationLoss(_OutcomeLoss):
@@ -184,9 +176,9 @@ class OutcomeRepresentationLoss(_OutcomeLoss):
         pos_weight: float | None = None,
     ) -> None:
         weights = {
-            "lambda_nce": _check_weight("lambda_nce", lambda_nce),
-            "lambda_ttg": _check_weight("lambda_ttg", lambda_ttg),
-            "lambda_term": _check_weight("lambda_term", lambda_term),
+            "lambda_nce": check_number(lambda_nce, "lambda_nce", minimum=0.0),
+            "lambda_ttg": check_number(lambda_ttg, "lambda_ttg", minimum=0.0),
+            "lambda_term": check_number(lambda_term, "lambda_term", minimum=0.0),
         }
         if not any(weights.values()):
             raise ValueError("At least one of lambda_nce, lambda_ttg and lambda_term must be > 0.")
@@ -229,7 +221,7 @@ class OutcomeRepresentationLoss(_OutcomeLoss):
 
     @lambda_nce.setter
     def lambda_nce(self, value: float) -> None:
-        self._lambda_nce = _check_weight("lambda_nce", value)
+        self._lambda_nce = check_number(value, "lambda_nce", minimum=0.0)
         self._refresh_keys()
 
     @property
@@ -239,7 +231,7 @@ class OutcomeRepresentationLoss(_OutcomeLoss):
 
     @lambda_ttg.setter
     def lambda_ttg(self, value: float) -> None:
-        self._lambda_ttg = _check_weight("lambda_ttg", value)
+        self._lambda_ttg = check_number(value, "lambda_ttg", minimum=0.0)
         self._refresh_keys()
 
     @property
@@ -249,7 +241,7 @@ class OutcomeRepresentationLoss(_OutcomeLoss):
 
     @lambda_term.setter
     def lambda_term(self, value: float) -> None:
-        self._lambda_term = _check_weight("lambda_term", value)
+        self._lambda_term = check_number(value, "lambda_term", minimum=0.0)
         self._refresh_keys()
 
     @property

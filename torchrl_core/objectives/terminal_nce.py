@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
@@ -14,7 +13,7 @@ from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torch import nn
 
-from torchrl_core._validation import integer_ids
+from torchrl_core._validation import check_number, integer_ids
 from torchrl_core.objectives._base import _check_reduction, _OutcomeLoss, _prefixed
 
 __all__ = ["TerminalNCELoss"]
@@ -166,13 +165,10 @@ class TerminalNCELoss(_OutcomeLoss):
     ) -> None:
         if gather is not None and not callable(gather):
             raise TypeError(f"gather must be a callable or None, got {type(gather).__name__}.")
-        if isinstance(temperature, bool) or not isinstance(temperature, (int, float)):
-            raise TypeError(f"temperature must be a float, got {temperature!r}.")
-        if not (math.isfinite(temperature) and temperature > 0):
-            raise ValueError(f"temperature must be a finite number > 0, got {temperature!r}.")
+        temperature = check_number(temperature, "temperature", positive=True)
         super().__init__()
         self.encoder = encoder
-        self.temperature = float(temperature)
+        self.temperature = temperature
         self.in_batch_negatives = bool(in_batch_negatives)
         self.symmetric = bool(symmetric)
         self.normalize = bool(normalize)

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -44,7 +43,7 @@ from torchrl.envs.batched_envs import BatchedEnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
-from torchrl_core._ray import _import_ray
+from torchrl_core._ray import _import_ray, one_line_reason, ordered_actor_map
 from torchrl_core._validation import check_int
 
 __all__ = [
@@ -140,11 +139,6 @@ class _FlagPolicyErrors(TensorDictModuleBase):
             raise _PolicyError() from err
 
 
-def _reason(err: BaseException) -> str:
-    text = str(err).strip().splitlines()
-    return f"{type(err).__name__}: {text[0].rstrip('.') if text else ''}".rstrip(": ")
-
-
 def _check_retries(max_retries: int) -> None:
     check_int(max_retries, "max_retries", minimum=0)
 
@@ -199,7 +193,7 @@ class _RoundRunner:
         try:
             self.base.close(raise_if_closed=False)
         except Exception as err:  # noqa: BLE001 - a dead worker makes the shutdown complain
-            torchrl_logger.info(f"evaluation: closing the failed env raised {_reason(err)}")
+            torchrl_logger.info(f"evaluation: closing the failed env raised {one_line_reason(err)}")
         # A ParallelEnv whose worker died is left half-closed (workers gone, is_closed False).
         self.base.is_closed = True
         self.base.start()
@@ -235,7 +229,7 @@ class _RoundRunner:
             except _PolicyError as err:
                 raise err.__cause__ from None
             except Exception as err:  # noqa: BLE001 - an env fault: restart, retry or record
-                reason = _reason(err)
+                reason = one_line_reason(err)
                 outcome = "retried" if attempt <= self.max_retries else "recorded"
                 faults.append(
                     {"round": r, "attempt": attempt, "reason": reason, "outcome": outcome}
@@ -259,7 +253,7 @@ class _RoundRunner:
                     self._restart()
                 except Exception as restart_err:  # noqa: BLE001 - tried again before the next run
                     torchrl_logger.warning(
-                        f"evaluation: restarting the envs failed: {_reason(restart_err)}"
+                        f"evaluation: restarting the envs failed: {one_line_reason(restart_err)}"
                     )
                     self._broken = True
                 if outcome == "recorded":
@@ -441,6 +435,7 @@ class _RoundWorker:
         settings: dict[str, Any],
     ) -> None:
         torch.set_num_threads(1)  # one actor per CPU: intra-op threads would only contend
+        settings = dict(settings)  # its own copy: the driver's dict is shared by every actor
         self.exploration = _EXPLORATION[settings.pop("exploration")]
         self.env = make_env()
         self.actor = make_actor()
@@ -532,84 +527,64 @@ def evaluate_policy_ray(
         "success_key": success_key,
         "max_retries": max_retries,
     }
+    deaths: dict[int, list[dict[str, Any]]] = {}  # by round: the actor deaths met
+    timing: dict[str, Any] = {}
 
-    def spawn():
-        return remote_worker.remote(make_env, make_actor, dict(settings))
+    def rounds(sizes: list[int]) -> range:
+        timing["start"] = time.perf_counter()  # the rollouts' time, as evaluate_policy's
+        timing["num_envs"] = sizes[0]
+        return range(math.ceil(episodes / sizes[0]))
 
-    actors = [spawn() for _ in range(workers)]
+    def record(r: int, reason: str, outcome: str) -> None:
+        faults = deaths.setdefault(r, [])
+        faults.append(
+            {"round": r, "attempt": len(faults) + 1, "reason": reason, "outcome": outcome}
+        )
+
+    def on_retry(r: int, idx: int, attempt: int, reason: str) -> None:
+        record(r, f"Ray actor died: {reason}", "retried")
+        torchrl_logger.warning(
+            f"evaluation (ray): worker {idx} died in round {r}: Ray actor died: {reason}; "
+            "starting a new one and re-running the round"
+        )
+
+    def give_up(r: int, reason: str, err: BaseException) -> dict[str, Any]:
+        reason = f"Ray actor died: {reason}"
+        record(r, reason, "recorded")
+        torchrl_logger.warning(
+            f"evaluation (ray): round {r} lost its worker {max_retries + 1} times ({reason}); "
+            "round recorded as failed"
+        )
+        n = timing["num_envs"]
+        return {
+            "round": r,
+            "success": [False] * n,
+            "steps": [None] * n,
+            "faults": [],
+            "error": reason,
+        }
+
     bar = tqdm(total=episodes, desc="evaluation (ray)", unit="episode", disable=not progress)
+    ordered = []
     try:
-        try:
-            sizes = ray.get([actor.num_envs.remote() for actor in actors])
-        except ray.exceptions.RayError as err:
-            raise RuntimeError(
-                "evaluation (ray): the workers could not build their env and actor (make_env "
-                "and make_actor must be importable and picklable where Ray runs them)"
-            ) from err
-        num_envs = sizes[0]
-        start = time.perf_counter()  # the rollouts' time, as evaluate_policy's (start-up aside)
-        rounds = math.ceil(episodes / num_envs)
-        todo = deque(range(rounds))
-        outcomes: dict[int, dict[str, Any]] = {}
-        deaths: dict[int, list[dict[str, Any]]] = {}
-        pending: dict[Any, tuple[int, int]] = {}
-
-        def submit(idx: int) -> None:
-            if todo:
-                r = todo.popleft()
-                pending[actors[idx].run.remote(r)] = (idx, r)
-
-        for idx in range(workers):
-            submit(idx)
-        while pending:
-            (ref,), _ = ray.wait(list(pending), num_returns=1)
-            idx, r = pending.pop(ref)
-            try:
-                out = ray.get(ref)
-            except (ray.exceptions.RayActorError, ray.exceptions.WorkerCrashedError) as err:
-                faults = deaths.setdefault(r, [])
-                outcome = "retried" if len(faults) < max_retries else "recorded"
-                reason = f"Ray actor died: {_reason(err)}"
-                faults.append(
-                    {"round": r, "attempt": len(faults) + 1, "reason": reason, "outcome": outcome}
-                )
-                torchrl_logger.warning(
-                    f"evaluation (ray): worker {idx} died in round {r}: {reason}; starting a new "
-                    + (
-                        "one and re-running the round"
-                        if outcome == "retried"
-                        else "one, round recorded as failed"
-                    )
-                )
-                ray.kill(actors[idx], no_restart=True)
-                actors[idx] = spawn()
-                if outcome == "retried":
-                    todo.appendleft(r)
-                else:
-                    outcomes[r] = {
-                        "round": r,
-                        "success": [False] * num_envs,
-                        "steps": [None] * num_envs,
-                        "faults": [],
-                        "error": reason,
-                    }
-                submit(idx)
-                continue
-            except ray.exceptions.RayTaskError as err:  # the actor raised: a policy error
-                raise RuntimeError(f"evaluation (ray): round {r} raised in worker {idx}") from err
-            outcomes[r] = out
-            bar.update(min(num_envs, episodes - bar.n))
-            submit(idx)
-        ordered = []
-        for r in range(rounds):
-            out = dict(outcomes[r])
-            out["faults"] = deaths.get(r, []) + out["faults"]
-            ordered.append(out)
+        for r, out in ordered_actor_map(
+            ray,
+            remote_worker,
+            (make_env, make_actor, settings),
+            rounds,
+            workers=workers,
+            max_retries=max_retries,
+            name="evaluation (ray)",
+            ready="num_envs",
+            give_up=give_up,
+            on_retry=on_retry,
+        ):
+            ordered.append({**out, "faults": deaths.get(r, []) + out["faults"]})
+            bar.update(min(timing["num_envs"], episodes - bar.n))
     finally:
         bar.close()
-        for actor in actors:
-            ray.kill(actor, no_restart=True)
-    return _merge(ordered, episodes, num_envs, time.perf_counter() - start, "ray", workers)
+    elapsed = time.perf_counter() - timing["start"]
+    return _merge(ordered, episodes, timing["num_envs"], elapsed, "ray", workers)
 
 
 # ----------------------------------------------------------------------------- one switch

@@ -291,7 +291,7 @@ _RESUME_MAY_CHANGE = {
     "device",
 }
 
-# checkpoint.pt: older ones carry no format and are read as version 1 (with a warning)
+# checkpoint.pt: its format, checked on resume
 _CHECKPOINT_FORMAT, _CHECKPOINT_FORMAT_VERSION = "torchrl_core.stage1_checkpoint", 1
 
 

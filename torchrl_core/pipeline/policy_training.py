@@ -27,6 +27,7 @@ from torch import nn
 from torchrl import torchrl_logger
 
 from torchrl_core._io import atomic_torch_save, atomic_write_text, load_torch_file
+from torchrl_core._validation import check_int
 from torchrl_core.data import ChunkWindowBuffer, DemoDataset
 from torchrl_core.data.dataset import find_demo_datasets, read_metadata
 from torchrl_core.data.generation import SEED_OFFSETS
@@ -58,7 +59,7 @@ from torchrl_core.pipeline.training_loop import (
     run_training,
     start_run,
 )
-from torchrl_core.policies.config import PolicyConfig, build_policy, check_positive_int
+from torchrl_core.policies.config import PolicyConfig, build_policy
 from torchrl_core.prototypes import GoalPrototypeBank
 from torchrl_core.tasks import TASK_INSTRUCTIONS, resolve_task_name, task_id
 from torchrl_core.transforms import GoalPrototypeTransform, OutcomeEmbeddingTransform
@@ -76,7 +77,7 @@ __all__ = [
 ]
 
 POLICY_FORMAT = "torchrl_core.policy"
-#: 2: goal "text" is [obs; z_t; e_text] (version-1 files' "text" is read as "text_only")
+#: 2: goal "text" is [obs; z_t; e_text] (the paper's +TEXT; [obs; e_text] is "text_only")
 POLICY_FORMAT_VERSION = 2
 #: periodic evaluations during training use their own seeds, so the final (honest) evaluation on
 #: ``SEED_OFFSETS["eval"]`` never reuses the episodes that a best-checkpoint choice looked at.
@@ -176,14 +177,12 @@ class PolicyTrainingConfig:
             self.policy = PolicyConfig.from_dict(self.policy)
         if self.tasks is not None:
             self.tasks = [resolve_task_name(t) for t in self.tasks]
-        for name in ("epochs", "batch_size", "eval_episodes", "eval_envs", "eval_max_steps"):
-            check_positive_int(name, getattr(self, name))
-        for name in ("log_every", "checkpoint_every"):
-            check_positive_int(name, getattr(self, name))
-        if self.eval_every < 0:
-            raise ValueError(f"eval_every must be >= 0 (0: no evaluation), got {self.eval_every}.")
+        counts = ("epochs", "batch_size", "eval_episodes", "eval_envs", "eval_max_steps")
+        for name in (*counts, "log_every", "checkpoint_every"):
+            check_int(getattr(self, name), name, minimum=1)
+        check_int(self.eval_every, "eval_every (0: no evaluation)", minimum=0)
         if self.max_demos is not None:
-            check_positive_int("max_demos", self.max_demos)
+            check_int(self.max_demos, "max_demos", minimum=1)
         source = self.policy.goal_source
         if (self.policy.needs_z_t or source == "prototype") and not self.encoder:
             raise ValueError(
@@ -540,7 +539,7 @@ _RESUME_MAY_CHANGE = {
     "device",
     "on_non_finite",
 }
-# checkpoint.pt: older ones carry no format and are read as version 1 (with a warning)
+# checkpoint.pt: its format, checked on resume
 _CHECKPOINT_FORMAT, _CHECKPOINT_FORMAT_VERSION = "torchrl_core.stage3_checkpoint", 1
 
 
@@ -608,12 +607,12 @@ def load_policy(path: str | Path, map_location: Any = "cpu") -> PolicyBundle:
     if not isinstance(state, dict) or state.get("format") != POLICY_FORMAT:
         raise ValueError(f"{path} is not a torchrl_core policy file (format {POLICY_FORMAT!r}).")
     version = state.get("format_version")
-    if version not in (1, POLICY_FORMAT_VERSION):
+    if version != POLICY_FORMAT_VERSION:
         raise ValueError(
-            f"{path} has policy format version {version}; this torchrl_core reads versions 1 "
-            f"to {POLICY_FORMAT_VERSION}. {fix}"
+            f"{path} has policy format version {version}; this torchrl_core reads version "
+            f"{POLICY_FORMAT_VERSION} only. {fix}"
         )
-    cfg = PolicyConfig.from_dict(state["policy_config"], format_version=version)
+    cfg = PolicyConfig.from_dict(state["policy_config"])
     # where map_location put the tensors (a str, a device, a dict or a function)
     device = next(iter(state["state_dict"].values())).device
     policy, _ = build_policy(cfg)

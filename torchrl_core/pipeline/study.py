@@ -416,7 +416,7 @@ def _key(*parts: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:10]
 
 
-# A cell's result.json (older ones carry no format entry: read as version 1).
+# A cell's result.json: its format, and a checksum of its content.
 _RESULT_FORMAT, _RESULT_FORMAT_VERSION = "torchrl_core.study_cell_result", 1
 
 
@@ -431,15 +431,14 @@ def _read_cell_result(path: Path) -> dict[str, Any]:
         ) from err
     if not isinstance(record, dict) or not {"cells", "seconds"} <= set(record):
         raise IntegrityError(f"study result {str(path)!r} lacks 'cells' / 'seconds'. {fix}")
-    if "format" in record or "format_version" in record:
-        check_format(
-            record,
-            path,
-            format=_RESULT_FORMAT,
-            version=_RESULT_FORMAT_VERSION,
-            what="study result",
-            fix=fix,
-        )
+    check_format(
+        record,
+        path,
+        format=_RESULT_FORMAT,
+        version=_RESULT_FORMAT_VERSION,
+        what="study result",
+        fix=fix,
+    )
     verify_json_checksum(record, path, what="study result", fix=fix)
     return record
 
@@ -679,8 +678,7 @@ class _Runner:
         self, cell: StudyCell, result_file: Path, fingerprint: str
     ) -> list[CellResult]:
         record = _read_cell_result(result_file)
-        stored = record.get("fingerprint") or self._home_fingerprint(cell)
-        if stored != fingerprint:
+        if record.get("fingerprint") != fingerprint:
             raise ValueError(
                 f"{result_file} holds a result made with other settings than study "
                 f"{self.cfg.name!r} asks for in cell {cell.folder}; run this study in another "
@@ -690,19 +688,6 @@ class _Runner:
         return [
             dataclasses.replace(CellResult.from_dict(r), method=method) for r in record["cells"]
         ]
-
-    def _home_fingerprint(self, cell: StudyCell) -> str | None:
-        """Results written before cells carried a fingerprint were made by the folder's first
-        study (``config.json``): the cell's fingerprint under that study's config."""
-        config_file = self.out / "config.json"
-        if not config_file.is_file():
-            return None
-        home = StudyConfig(**json.loads(config_file.read_text()))
-        runner = _Runner(home, self.out, progress=False)
-        for other in study_cells(home):
-            if other.folder == cell.folder:
-                return runner.cell_fingerprint(other)
-        return None
 
     def shared_artefacts(
         self, cell: StudyCell
@@ -881,7 +866,7 @@ def run_study(
     if config_file.is_file():
         saved = json.loads(config_file.read_text())
         # where it runs (device, evaluation backend) is not part of a study's identity: a
-        # study may resume on another device or backend (older configs lack the backend keys)
+        # study may resume on another device or backend
         placement = ("device", "final_backend", "final_workers", "demo_backend")
         saved = {k: v for k, v in saved.items() if k not in placement}
         same = {k: v for k, v in json.loads(json.dumps(wanted)).items() if k not in placement}

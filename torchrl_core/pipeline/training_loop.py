@@ -312,7 +312,6 @@ def _resume(
         fix=BAD_CHECKPOINT,
         format=settings.checkpoint_format,
         version=settings.checkpoint_version,
-        legacy_ok=True,
         weights_only=False,
     )
     check_resumable(state["config"], settings.config, path, settings.may_change)

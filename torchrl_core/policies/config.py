@@ -204,7 +204,7 @@ class PolicyConfig:
         if self.n_action_steps is None:
             self.n_action_steps = CHUNK_DEFAULTS[self.obs][1]
         for name in ("horizon", "n_obs_steps", "n_action_steps", "num_points", "action_dim"):
-            check_positive_int(name, getattr(self, name))
+            check_int(getattr(self, name), name, minimum=1)
         if self.horizon < self.n_obs_steps - 1 + self.n_action_steps:
             raise ValueError(
                 f"horizon ({self.horizon}) must cover the executed actions: it needs >= "
@@ -276,25 +276,13 @@ class PolicyConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any], *, format_version: int | None = None) -> PolicyConfig:
-        """The config of :meth:`to_dict`'s dict; an unknown field is a ValueError.
-
-        ``format_version=1`` reads a dict of a version-1 policy file, whose ``"text"`` was the
-        condition ``[obs; e_text]``: it becomes ``"text_only"`` (its ``goal_dim`` of 384 was the
-        text embedding's size, which ``text_only`` does not read).
-        """
-        if format_version == 1 and data.get("goal") == "text":
-            data = {**data, "goal": "text_only"}
+    def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
+        """The config of :meth:`to_dict`'s dict; an unknown field is a ValueError."""
         known = {f.name for f in fields(cls)}
         unknown = set(data) - known
         if unknown:
             raise ValueError(f"unknown PolicyConfig field(s) {sorted(unknown)}.")
         return cls(**data)
-
-
-def check_positive_int(name: str, value: Any) -> None:
-    """A TypeError (not an integer, or a bool) or ValueError (< 1) naming ``name``."""
-    check_int(value, name, minimum=1)
 
 
 def _choice(name: str, value: Any, accepted: tuple[str, ...]) -> None:

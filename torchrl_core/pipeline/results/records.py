@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from torchrl_core._validation import check_int
 from torchrl_core.tasks import ALL_TASKS, resolve_task_name, task_group
 
 __all__ = ["CellResult", "DIFFICULTY_GROUPS", "PROTOCOLS", "read_results"]
@@ -63,18 +64,9 @@ def _check_keys(obj: Any, accepted: Sequence[str], where: str) -> None:
         )
 
 
-def _check_int(value: Any, where: str, minimum: int | None = None) -> int:
-    # bool is an int subclass; True as an episode count is always a bug.
-    if not isinstance(value, int) or isinstance(value, bool):
-        raise TypeError(f"{where} must be an integer, got {value!r} ({type(value).__name__})")
-    if minimum is not None and value < minimum:
-        raise ValueError(f"{where} must be an integer >= {minimum}, got {value}")
-    return value
-
-
 def _check_counts(obj: Mapping[str, Any], where: str) -> tuple[int, int]:
-    episodes = _check_int(obj["episodes"], f"{where}.episodes", minimum=1)
-    successes = _check_int(obj["successes"], f"{where}.successes", minimum=0)
+    episodes = check_int(obj["episodes"], f"{where}.episodes", minimum=1)
+    successes = check_int(obj["successes"], f"{where}.successes", minimum=0)
     if successes > episodes:
         raise ValueError(f"{where}.successes must be in [0, episodes={episodes}], got {successes}")
     return successes, episodes
@@ -122,7 +114,7 @@ class CellResult:
         if not isinstance(self.method, str) or not self.method.strip():
             raise ValueError(f"method must be a non-empty string, got {self.method!r}")
         object.__setattr__(self, "method", self.method.strip())
-        _check_int(self.seed, "seed")
+        check_int(self.seed, "seed")
         if isinstance(self.evaluations, (str, bytes, Mapping)) or not isinstance(
             self.evaluations, Iterable
         ):
@@ -134,7 +126,7 @@ class CellResult:
         for i, ev in enumerate(self.evaluations):
             where = f"evaluations[{i}]"
             _check_keys(ev, _EVAL_KEYS, where)
-            step = _check_int(ev["step"], f"{where}.step", minimum=0)
+            step = check_int(ev["step"], f"{where}.step", minimum=0)
             successes, episodes = _check_counts(ev, where)
             evaluations.append({"step": step, "successes": successes, "episodes": episodes})
         evaluations.sort(key=lambda ev: ev["step"])

@@ -11,12 +11,12 @@ from typing import Any
 from scipy.stats import norm
 from scipy.stats import t as student_t
 
+from torchrl_core._validation import check_int
 from torchrl_core.pipeline.results.records import (
     DIFFICULTY_GROUPS,
     CellResult,
     _as_cell,
     _check_counts,
-    _check_int,
     _task_order,
 )
 from torchrl_core.tasks import TASK_GROUPS, task_group
@@ -50,7 +50,7 @@ def top_k_mean(rates: Iterable[float], k: int = 5) -> float:
         >>> top_k_mean([0.5, 1.0])
         0.75
     """
-    _check_int(k, "k", minimum=1)
+    check_int(k, "k", minimum=1)
     values = _check_rates(rates, "top_k_mean")
     best = sorted(values, reverse=True)[:k]
     return statistics.fmean(best)
@@ -171,7 +171,7 @@ def summarise(
         >>> s["per_task"]["reach-v3"]["dp3"]["final"]["mean"], s["average"]["dp3"]["dp3"]["mean"]
         (0.9, 0.9)
     """
-    _check_int(k, "k", minimum=1)
+    check_int(k, "k", minimum=1)
     cell_list = [_as_cell(c) for c in cells]
     if not cell_list:
         raise ValueError("summarise needs at least one cell, got none")
