@@ -886,6 +886,11 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=torchrl_core.__version__)
+    parser.add_argument(
+        "--debug",
+        action="store_true",
+        help="on an error, raise it with its full traceback instead of the one-line message",
+    )
     sub = parser.add_subparsers(dest="command", metavar="<subcommand>")
     _add_generate(sub)
     _add_train_encoder(sub)
@@ -950,12 +955,29 @@ def _one_line(err: BaseException) -> str:
     return " ".join(str(text).split()) or type(err).__name__
 
 
+#: what an interrupted command leaves behind, by command (the interrupt message names it)
+_INTERRUPTED_LEAVES = {
+    "generate": "the datasets finished before the interrupt are kept, no partial one is left; "
+    "--resume generates the rest",
+    "train-encoder": "the last checkpoint (OUT/checkpoint.pt) is intact; --resume continues from it",
+    "train-policy": "the last checkpoint (OUT/checkpoint.pt) is intact; --resume continues from it",
+    "build-prototypes": "no prototype file was written",
+    "evaluate": "nothing was written",
+    "study": "the finished cells are kept (OUT/cells/*/result.json) and a running cell's last "
+    "checkpoint is intact; the same command resumes",
+    "quickstart": "the finished cells and a running cell's last checkpoint are kept; the same "
+    "command resumes",
+}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``torchrl-core``; returns the exit status.
 
     Bad input (an unknown task, an out-of-range option, a missing or unreadable file, a missing
     optional dependency) gives exit status 2 and a one-line ``torchrl-core <command>: error:
-    ...`` on stderr, never a traceback; usage errors are argparse's (exit status 2).
+    ...`` on stderr, never a traceback (``--debug`` raises it with its traceback instead); usage
+    errors are argparse's (exit status 2). An interrupt (Ctrl-C) gives exit status 130 and says
+    what the command left on disk.
     """
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -975,13 +997,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         pickle.UnpicklingError,  # a torch file that is not one
         ImportError,  # an optional extra that is not installed
     ) as err:
+        if args.debug:
+            raise
         print(f"torchrl-core {args.command}: error: {_one_line(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(
-            f"torchrl-core {args.command}: interrupted; no partial dataset was left.",
-            file=sys.stderr,
-        )
+        if args.debug:
+            raise
+        left = _INTERRUPTED_LEAVES.get(args.command, "nothing was written")
+        print(f"torchrl-core {args.command}: interrupted; {left}.", file=sys.stderr)
         return 130
 
 
