@@ -97,16 +97,23 @@ class OutcomeTrainingConfig:
         num_step_frames: ``K`` frames per sample for the auxiliary heads.
         negative_mix: weights of the negative sources.
         in_batch_negatives: also contrast against the other samples of the batch (other tasks).
-        batch_size, lr, weight_decay: optimisation.
-        max_steps: gradient steps; ``max_minutes`` stops earlier on a wall-clock budget.
-        temperature, lambda_nce, lambda_ttg, lambda_term: the loss (equations 1-4).
+        batch_size: samples per step (anchors, each with its positive and negatives).
+        lr: AdamW's learning rate.
+        weight_decay: AdamW's weight decay.
+        max_steps: gradient steps.
+        max_minutes: a wall-clock budget that stops the run earlier (none by default).
+        temperature: ``tau_c``, the InfoNCE temperature (equation 1).
+        lambda_nce: weight of the terminal InfoNCE (equation 4).
+        lambda_ttg: weight of the time-to-goal loss (0 removes it).
+        lambda_term: weight of the terminal classification loss (0 removes it).
         terminal_pos_weight: BCE weight of terminal frames; ``"auto"`` balances the classes
             (non-terminal / terminal frame count: terminal windows are ~5% of the frames).
         eval_fraction: fraction of the demos held out for diagnostics (never trained on): per
             (task, success) group over all datasets, the last ``ceil(fraction * n)`` episodes
             in the order of the sorted dataset paths, then of the episodes in each (so the
             split is fixed by the data, but renaming a dataset folder can change it).
-        log_every, checkpoint_every: in steps.
+        log_every: steps between logged losses.
+        checkpoint_every: steps between checkpoints.
         logger: TorchRL logger type (``"csv"``, ``"tensorboard"``, ``"wandb"``, ...);
             ``""`` or ``None``: no logger.
         seed: seeds the model, the split and the sampler.

@@ -96,13 +96,21 @@ class PolicyTrainingConfig:
         encoder: Stage-I ``encoder.pt`` (goal methods that read ``z_t`` or a prototype).
         prototypes: Stage-II prototype bank (goal methods with a prototype ``z_goal``).
         max_demos: use at most this many robot demos per task (the first ones).
-        epochs: passes over the windows; ``max_minutes`` stops earlier on a wall-clock budget.
-        batch_size, lr, weight_decay, warmup_steps: AdamW with a cosine schedule (DP3: 128, 1e-4,
-            1e-6, 500).
-        ema, ema_power, ema_max_decay: EMA of the weights (evaluated and saved).
-        eval_every: epochs between evaluations (0: none); ``eval_episodes`` per task;
-            ``eval_envs`` envs stepped together; ``eval_max_steps`` per episode.
-        log_every: steps between logged losses; ``checkpoint_every``: epochs between checkpoints.
+        epochs: passes over the windows.
+        max_minutes: a wall-clock budget that stops the run earlier (none by default).
+        batch_size: windows per step (DP3: 128).
+        lr: AdamW's learning rate, with a cosine schedule (DP3: 1e-4).
+        weight_decay: AdamW's weight decay (DP3: 1e-6).
+        warmup_steps: steps of linear warm-up before the cosine decay (DP3: 500).
+        ema: keep an exponential moving average of the weights; it is evaluated and saved.
+        ema_power: the EMA decay's warm-up power (diffusers' EMAModel).
+        ema_max_decay: the EMA's largest decay.
+        eval_every: epochs between periodic evaluations (0: none).
+        eval_episodes: episodes per task in each periodic evaluation.
+        eval_envs: envs stepped together in an evaluation.
+        eval_max_steps: steps per evaluation episode.
+        log_every: steps between logged losses.
+        checkpoint_every: epochs between checkpoints.
         logger: TorchRL logger type (``"csv"``, ``"tensorboard"``, ``"wandb"``...) or ``""``.
         seed: seeds the model, the sampler and the evaluation noise.
         device: where the policy, its EMA, the loss, the optimiser state and the frozen encoder
@@ -143,7 +151,7 @@ class PolicyTrainingConfig:
     data: list[str]
     out: str
     tasks: list[str] | None = None
-    policy: PolicyConfig | dict[str, Any] = field(default_factory=PolicyConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)  # a dict is read as one too
     encoder: str | None = None
     prototypes: str | None = None
     max_demos: int | None = None

@@ -119,14 +119,16 @@ class PolicyConfig:
         goal: goal method, one of :data:`GOAL_METHODS`.
         obs: ``"point_cloud"`` (point cloud + agent_pos, as DP3) or ``"state"``.
         preset: model sizes, one of :data:`POLICY_PRESETS`.
-        horizon, n_obs_steps, n_action_steps: ``H``, ``T_o`` and the executed actions per chunk.
-            Unset, they follow :data:`CHUNK_DEFAULTS`: DP3's Meta-World 4 / 2 / 3 on point clouds
-            (what passed the point-cloud gate, ``docs/results/point_cloud_gate``), DP3's current
-            code's 16 / 2 / 8 on ``state`` (what the state studies were measured with).
+        horizon: ``H``, actions per chunk. Unset, it follows :data:`CHUNK_DEFAULTS`: DP3's
+            Meta-World 4 on point clouds (what passed the point-cloud gate,
+            ``docs/results/point_cloud_gate``), 16 on ``state`` (what the state studies used).
+        n_obs_steps: ``T_o``, observation steps the policy reads.
+        n_action_steps: actions executed per chunk; unset: 3 on point clouds, 8 on ``state``.
         num_points: points per cloud the policy (and ``z_t``) reads: the prefix of the stored
             farthest-point-sampled cloud, or the env's cloud size at evaluation.
         action_dim: size of the action (4 in Meta-World).
-        state_dim, agent_pos_dim: sizes of the low-dimensional observations.
+        state_dim: size of ``state`` (18; 21 with the goal position).
+        agent_pos_dim: size of ``agent_pos`` (9).
         goal_dim: size of ``z_t`` (the outcome encoder's ``embed_dim``), and of ``z_goal`` except
             for the text methods, whose ``z_goal`` is the 384-d sentence embedding
             (:attr:`z_goal_dim`).
