@@ -20,21 +20,7 @@ Statistical Precipice" (NeurIPS 2021), as rliable implements it, with numpy and 
 - **paired differences** ``d[s, t] = b[s, t] - a[s, t]`` over task x seed
   (:func:`paired_comparison`);
 - **power**: how many seeds, at how many episodes, resolve a given difference
-  (:func:`power_estimate`).
-
-The power model: with ``S`` seeds and ``E`` final episodes per cell, the mean paired difference
-over ``T`` fixed tasks has variance
-
-.. math::
-
-    \operatorname{Var}(\bar d) = \frac{1}{S\,T^2} \sum_t \big(\sigma^2_{\mathrm{train},t}
-    + \sigma^2_{\mathrm{ep},t}(E)\big), \qquad
-    \sigma^2_{\mathrm{ep},t}(E) = \frac{p_{a,t}(1-p_{a,t}) + p_{b,t}(1-p_{b,t})}{E},
-
-where :math:`\sigma^2_{\mathrm{train},t}` is the seed-to-seed variance of the difference on task
-``t`` left after the episode noise at the measured ``E`` is taken out (floored at 0). A difference
-``delta`` is resolved (two-sided level ``alpha``, power ``1 - beta``) when
-:math:`(z_{1-\alpha/2} + z_{1-\beta}) \sqrt{\operatorname{Var}(\bar d)} \le \delta`.
+  (:func:`power_estimate`; its variance model is written out in ``docs/protocols.md``).
 """
 
 from __future__ import annotations

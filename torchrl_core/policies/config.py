@@ -21,8 +21,7 @@ method                  condition (paper eq. 6)              ``z_goal`` comes fr
 
 ``text`` is the paper's +TEXT: "the same policy backbones and conditioning interface as CORE, but
 replace z_goal with a frozen text embedding", so it reads ``z_t`` too and CORE - TEXT compares the
-prototype with the instruction alone. ``text_only`` is the +TEXT of this library's first studies
-(policy files of format version 1 that say ``text`` are read as ``text_only``).
+prototype with the instruction alone. ``text_only`` is the +TEXT of this library's first studies.
 ``random_task_goal`` is the identity control: a per-task constant with no outcome structure,
 where ``random_goal`` (a new vector each episode) removes the task's identity as well.
 
