@@ -53,7 +53,15 @@ BAD_CHECKPOINT = (
 @dataclass
 class StepLoss:
     """One step's losses: ``total`` is minimised; ``metrics`` holds every ``loss_*`` term and
-    the diagnostics; ``batch`` is what the step read (named in a non-finite report)."""
+    the diagnostics; ``batch`` is what the step read (named in a non-finite report).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> loss = torch.tensor(0.5)
+        >>> step = StepLoss(loss, {"loss_mse": loss}, ["loss_mse"], TensorDict({}, []))
+        >>> float(step.total), step.loss_keys
+        (0.5, ['loss_mse'])
+    """
 
     total: torch.Tensor
     metrics: TensorDictBase | dict[str, torch.Tensor]
@@ -79,6 +87,11 @@ class LoopSettings:
         checkpoint_format: the checkpoint's format name, checked on resume.
         per_rank_noise: under DDP, ranks > 0 draw their own noise (Stage III's diffusion noise)
             and the checkpoint keeps every rank's stream; Stage I draws nothing per rank.
+
+    Examples:
+        >>> settings = LoopSettings("Stage I", total_steps=2000, max_minutes=5, logger="csv")
+        >>> settings.desc or settings.what, settings.checkpoint_every, settings.on_non_finite
+        ('Stage I', 1000, 'raise')
     """
 
     what: str
@@ -112,6 +125,14 @@ class TrainingStage:
     Attributes a subclass sets: ``module`` (put in train mode before each step), ``optimizer``,
     and optionally ``scheduler`` (stepped after every step) and ``ema`` (an
     ``AveragedModel`` of ``module``, updated after every applied update).
+
+    Examples:
+        A stage must say how it computes its loss; :func:`run_training` shows a whole one:
+
+        >>> TrainingStage().compute_loss()
+        Traceback (most recent call last):
+        ...
+        NotImplementedError
     """
 
     module: nn.Module
