@@ -6,7 +6,7 @@ import json
 
 import pytest
 import torch
-from conftest import tiny_stage3_config
+from conftest import tiny_stage1_config, tiny_stage3_config
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -14,7 +14,6 @@ from torchrl_core.cli import main as cli_main
 from torchrl_core.data import SEED_OFFSETS, ObservationConfig, generate_task_datasets
 from torchrl_core.modules import ema_decay, load_outcome_encoder, make_ema
 from torchrl_core.pipeline import (
-    OutcomeTrainingConfig,
     make_chunk_actor,
     make_policy_env,
     train_outcome_encoder,
@@ -43,20 +42,7 @@ def stage12(tmp_path_factory):
             observation=ObservationConfig(obs=("state",)),
             progress=False,
         )
-    enc = train_outcome_encoder(
-        OutcomeTrainingConfig(
-            data=[str(demos)],
-            out=str(root / "encoder"),
-            obs_key="state",
-            preset="state",
-            batch_size=8,
-            num_negatives=4,
-            max_steps=10,
-            eval_fraction=0.0,
-            logger="",
-        ),
-        progress=False,
-    )
+    enc = train_outcome_encoder(tiny_stage1_config(demos, root / "encoder"), progress=False)
     encoder, _, _ = load_outcome_encoder(enc.encoder_path)
     bank = build_prototype_bank(encoder, demos, obs_key="state", num_clusters=2, top_k=1, n_init=1)
     bank.save(root / "prototypes.pt")

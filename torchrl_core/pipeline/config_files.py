@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Collection, Sequence
-from pathlib import Path
 from typing import Any
 
 if sys.version_info >= (3, 11):
@@ -20,7 +19,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
-__all__ = ["apply_overrides", "parse_config_text", "parse_override", "read_config_file"]
+__all__ = ["apply_overrides", "parse_config_text", "parse_override"]
 
 
 def parse_config_text(text: str, source: str) -> dict[str, Any]:
@@ -125,9 +124,3 @@ def _index(node: list, part: str, item: str) -> int:
             f"bad override {item!r}: {part!r} is not an index of a list of {len(node)} entries."
         )
     return int(part)
-
-
-def read_config_file(path: str | Path) -> dict[str, Any]:
-    """The settings in a TOML (or ``.json``) file."""
-    path = Path(path)
-    return parse_config_text(path.read_text(), str(path))

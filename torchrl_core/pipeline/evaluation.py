@@ -542,9 +542,10 @@ def evaluate_policy_ray(
         )
 
     def on_retry(r: int, idx: int, attempt: int, reason: str) -> None:
-        record(r, f"Ray actor died: {reason}", "retried")
+        reason = f"Ray actor died: {reason}"
+        record(r, reason, "retried")
         torchrl_logger.warning(
-            f"evaluation (ray): worker {idx} died in round {r}: Ray actor died: {reason}; "
+            f"evaluation (ray): worker {idx} died in round {r}: {reason}; "
             "starting a new one and re-running the round"
         )
 
