@@ -221,6 +221,20 @@ def test_kill_during_checkpoint_write_keeps_the_previous_one(tmp_path, warnings_
     assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]
 
 
+def test_atomic_writes_get_the_mode_of_a_plain_open(tmp_path):
+    """mkstemp's 0600 must not leak into results: a new file gets 0666 less the umask, a
+    replaced one keeps its own mode."""
+    old = os.umask(0o022)
+    try:
+        path = _io.atomic_write_text(tmp_path / "new.json", "{}")
+        assert path.stat().st_mode & 0o777 == 0o644
+        path.chmod(0o640)
+        _io.atomic_write_text(path, "[]")
+        assert path.stat().st_mode & 0o777 == 0o640
+    finally:
+        os.umask(old)
+
+
 def _looping_writer(path: str) -> None:
     """Child: writes checkpoints generation after generation until killed."""
     gen = 0

@@ -557,6 +557,16 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     return atomic_write(path, lambda f: f.write(data))
 
 
+def _file_mode(path: Path) -> int:
+    """The permission bits for ``path``: those of the file it replaces, else 0666 less the umask."""
+    try:
+        return path.stat().st_mode & 0o777
+    except FileNotFoundError:
+        umask = os.umask(0)
+        os.umask(umask)
+        return 0o666 & ~umask
+
+
 def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], Any]) -> Path:
     """The one atomic writer of the package: ``write(f)`` fills a temporary file beside
     ``path`` (opened ``w+b``, so a writer may read back what it wrote), which is fsynced and
@@ -577,6 +587,9 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], Any]) -> P
     try:
         with os.fdopen(fd, "w+b") as f:
             write(f)
+            # mkstemp creates the file 0600: give it the mode a plain open() would (or the
+            # replaced file's), so that written results stay readable by the group
+            os.fchmod(f.fileno(), _file_mode(path))
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
