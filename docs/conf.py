@@ -30,7 +30,6 @@ extensions = [
     "sphinx.ext.napoleon",
     "sphinx.ext.mathjax",
     "sphinx.ext.viewcode",
-    "sphinxarg.ext",
     "myst_nb",
 ]
 
@@ -41,7 +40,7 @@ myst_heading_anchors = 3
 nb_execution_mode = "off"
 # Warnings (tqdm, Meta-World) in the executed notebooks are noise on a page.
 nb_output_stderr = "remove"
-exclude_patterns = ["_build", "Thumbs.db", ".DS_Store"]
+exclude_patterns = ["_build", "Thumbs.db", ".DS_Store", "api/_cli_help.md"]
 
 # The API reference.
 autodoc_default_options = {"members": True, "show-inheritance": True}
@@ -97,6 +96,18 @@ def _reports_are_orphans(app, docname: str, source: list[str]) -> None:
         source[0] = "---\norphan: true\n---\n" + source[0]
 
 
+def _write_cli_help(app) -> None:
+    """``api/_cli_help.md``: each subcommand's ``--help``, generated from its dataclass."""
+    from torchrl_core.cli import COMMANDS, help_text
+
+    parts = [f"## `torchrl-core {name}`\n\n```text\n{help_text(name)}```\n" for name in COMMANDS]
+    target = DOCS / "api" / "_cli_help.md"
+    text = "\n".join(parts)
+    if not target.exists() or target.read_text() != text:
+        target.write_text(text)
+
+
 def setup(app) -> None:
     app.connect("builder-inited", _copy_tutorials)
+    app.connect("builder-inited", _write_cli_help)
     app.connect("source-read", _reports_are_orphans)

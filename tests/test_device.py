@@ -132,9 +132,9 @@ def test_cuda_requested_without_cuda_is_a_clear_error(stage12, tmp_path, monkeyp
     assert not (tmp_path / "s1").exists() and not (tmp_path / "s3").exists()
     # the CLI reports both errors and exits with status 2
     train = ["train-encoder", "--data", str(stage12["demos"]), "--out", str(tmp_path / "c")]
-    assert cli_main(train + ["--preset", "state", "--device", "cuda", "--no-progress"]) == 2
+    assert cli_main(train + ["--scale", "state", "--device", "cuda", "--no-progress"]) == 2
     assert "torch.cuda.is_available() is False" in capsys.readouterr().err
-    assert cli_main(train + ["--preset", "state", "--device", "gpu", "--no-progress"]) == 2
+    assert cli_main(train + ["--scale", "state", "--device", "gpu", "--no-progress"]) == 2
     assert "unknown device 'gpu'" in capsys.readouterr().err
     assert cli_main(["evaluate", "any.pt", "--device", "cuda"]) == 2
     assert "torch.cuda.is_available() is False" in capsys.readouterr().err

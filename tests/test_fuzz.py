@@ -26,13 +26,15 @@ a minute on 2 CPU cores; ``docs/reliability_bad_input.md`` lists what is tried a
 
 from __future__ import annotations
 
-import argparse
 import contextlib
+import dataclasses
 import functools
 import io
 import json
 import shutil
 import tempfile
+import types
+import typing
 from pathlib import Path
 
 import pytest
@@ -1221,20 +1223,59 @@ def _reached(*args, **kwargs):
 
 
 # Options left out of the fuzz: --executor hands cells to a cluster scheduler (never to be started
-# from a test); --help/--version are argparse's.
-_CLI_SKIPPED = {"help", "version", "executor", "executor_option"}
+# from a test).
+_CLI_SKIPPED = {"executor", "executor_option"}
 
 
-def _cli_options() -> dict[str, list[argparse.Action]]:
-    """Each subcommand's arguments, read from the parser itself (new options are fuzzed too)."""
-    from torchrl_core.cli import build_parser
+@dataclasses.dataclass
+class _Option:
+    """One option of a subcommand, read from its dataclass (as tyro builds it)."""
 
-    parser = build_parser()
-    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    return {
-        name: [a for a in sp._actions if a.dest not in _CLI_SKIPPED]
-        for name, sp in sub.choices.items()
-    }
+    dest: str
+    flags: list[str]  # empty: a positional argument
+    kind: str  # "int", "float", "bool", "json" or "str"
+    choices: tuple = ()
+    many: bool = False
+
+
+def _option(name: str, tp: object, extras: tuple) -> _Option:
+    positional = any("Positional" in repr(m) for m in extras)
+    args = [a for a in typing.get_args(tp) if a is not type(None)]
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        literal = [a for a in args if typing.get_origin(a) is typing.Literal]
+        tp = literal[0] if literal else args[0]  # Optional[T] -> T; a named crop box or a tuple
+    flag = "--" + name.replace("_", "-")
+    if typing.get_origin(tp) is typing.Literal:
+        return _Option(name, [flag], "str", typing.get_args(tp))
+    if typing.get_origin(tp) in (list, tuple):
+        inner = typing.get_args(tp)[0]
+        kind = {int: "int", float: "float"}.get(inner, "str")
+        return _Option(name, [flag], kind, many=True)
+    if tp is bool:
+        return _Option(name, [flag, "--no-" + flag[2:]], "bool")
+    kind = {int: "int", float: "float", dict: "json"}.get(typing.get_origin(tp) or tp, "str")
+    return _Option(name, [] if positional else [flag], kind)
+
+
+def _command_options(cls: type) -> list[_Option]:
+    hints = typing.get_type_hints(cls, include_extras=True)
+    options = []
+    for f in dataclasses.fields(cls):
+        tp, extras = hints[f.name], ()
+        if typing.get_origin(tp) is typing.Annotated:
+            tp, extras = typing.get_args(tp)[0], typing.get_args(tp)[1:]
+        if dataclasses.is_dataclass(tp):  # a flattened config: its fields are options
+            options += _command_options(tp)
+        elif f.name not in _CLI_SKIPPED:
+            options.append(_option(f.name, tp, extras))
+    return options
+
+
+def _cli_options() -> dict[str, list[_Option]]:
+    """Each subcommand's options, read from its dataclass (new fields are fuzzed too)."""
+    from torchrl_core.cli import COMMANDS
+
+    return {name: _command_options(cls) for name, cls in COMMANDS.items()}
 
 
 CLI_OPTIONS = _cli_options()
@@ -1254,22 +1295,25 @@ CLI_STRINGS = {
     "logger": ["csv", ""],
     "camera": ["corner4"],
     "only": ["dp3"],
+    "set": ["seeds=[0]", "stage3.epochs=1"],
 }
 
 
-def _valid_values(draw, action: argparse.Action) -> list[str]:
+def _valid_values(draw, option: _Option) -> list[str]:
     def one() -> str:
-        if action.choices:
-            return str(draw(st.sampled_from(sorted(map(str, action.choices)))))
-        if action.type is int:
+        if option.choices:
+            return str(draw(st.sampled_from(sorted(map(str, option.choices)))))
+        if option.kind == "int":
             return str(draw(st.integers(1, 4)))
-        if action.type is float:
+        if option.kind == "float":
             return repr(draw(st.floats(0.05, 0.9)))
-        return draw(st.sampled_from(CLI_STRINGS.get(action.dest, ["x"])))
+        if option.kind == "json":
+            return draw(st.sampled_from(["{}", '{"pc_out": 32}']))
+        return draw(st.sampled_from(CLI_STRINGS.get(option.dest, ["x"])))
 
-    if action.nargs == 0:
+    if option.kind == "bool":
         return []
-    count = draw(st.integers(1, 2)) if action.nargs in ("+", "*") else 1
+    count = draw(st.integers(1, 2)) if option.many else 1
     return [one() for _ in range(count)]
 
 
@@ -1279,19 +1323,19 @@ def cli_argv(draw):
     command = draw(st.sampled_from(sorted(CLI_OPTIONS)))
     actions = CLI_OPTIONS[command]
     argv = [command]
-    for action in actions:
-        if not action.option_strings:  # positional
-            argv += _valid_values(draw, action)
-    options = [a for a in actions if a.option_strings]
+    for option in actions:
+        if not option.flags:  # positional
+            argv += _valid_values(draw, option)
+    options = [a for a in actions if a.flags]
     chosen = (
         draw(st.lists(st.sampled_from(options), max_size=4, unique_by=lambda a: a.dest))
         if options
         else []
     )
     spans = []  # where each option's values are
-    for action in chosen:
-        argv.append(draw(st.sampled_from(action.option_strings)))
-        values = _valid_values(draw, action)
+    for option in chosen:
+        argv.append(draw(st.sampled_from(option.flags)))
+        values = _valid_values(draw, option)
         spans.append((len(argv), len(values)))
         argv += values
     if command == "study" and "--config" not in argv:
@@ -1381,10 +1425,10 @@ def test_cli_arguments(cli_sandbox, argv):
     event(f"cli: {kind} {code}")
     assert "Traceback" not in stderr
     lines = [line for line in stderr.splitlines() if line.strip() and "[torchrl]" not in line]
-    if kind == "exit":  # argparse: a usage error (2) or --help / --version (0)
+    if kind == "exit":  # tyro: a usage error (2, its boxed message) or --help (0)
         assert code in (0, 2)
         if code == 2:
-            assert lines and "error:" in lines[-1]
+            assert lines, "a usage error says what was wrong"
     elif kind == "returned" and code != 0:
         assert code == 2
         assert len(lines) == 1 and lines[0].startswith(f"torchrl-core {command}: error: "), lines
@@ -1395,20 +1439,21 @@ def test_cli_arguments(cli_sandbox, argv):
 @pytest.mark.parametrize(
     "argv, names",
     [
-        (["generate", "--workers", "0"], "--workers"),
-        (["generate", "--seed", "-1"], "--seed"),
+        (["generate", "--workers", "0"], "workers"),
+        (["generate", "--seed", "-1"], "seed"),
         (["generate", "--tasks", "drawer-opn"], "drawer-opn"),
-        (["train-encoder", "--window", "0"], "--window"),
-        (["train-encoder", "--num-negatives", "-2"], "--num-negatives"),
-        (["train-encoder", "--lr", "nan"], "--lr"),
-        (["train-encoder", "--temperature", "0"], "--temperature"),
-        (["train-encoder", "--lambda-ttg", "-1"], "--lambda-ttg"),
-        (["train-encoder", "--minutes", "-1"], "--minutes"),
-        (["train-policy", "--down-dims", "0", "16"], "--down-dims"),
-        (["train-policy", "--lr", "inf"], "--lr"),
+        (["train-encoder", "--window", "0"], "window"),
+        (["train-encoder", "--num-negatives", "-2"], "num_negatives"),
+        (["train-encoder", "--lr", "nan"], "lr"),
+        (["train-encoder", "--temperature", "0"], "temperature"),
+        (["train-encoder", "--lambda-ttg", "-1"], "lambda_ttg"),
+        (["train-encoder", "--max-minutes", "-1"], "max_minutes"),
+        (["train-policy", "--overrides", '{"down_dims": [0, 16]}'], "down_dims"),
+        (["train-policy", "--lr", "inf"], "lr"),
+        (["train-policy", "--ema-max-decay", "1.5"], "ema_max_decay"),
         (["evaluate", "garbage.pt"], "garbage.pt"),
-        (["evaluate", "dict.pt", "--episodes", "0"], "--episodes"),
-        (["study", "--config", "quickstart", "--max-cells", "-1"], "--max-cells"),
+        (["evaluate", "dict.pt", "--episodes", "0"], "episodes"),
+        (["study", "--config", "quickstart", "--max-cells", "-1"], "max_cells"),
         (["study", "--config", "quickstart", "--only", "dp9"], "dp9"),
         (["study", "--config", "metadata.json"], "metadata.json"),
         (["build-prototypes", "--encoder", "garbage.pt"], "garbage.pt"),
@@ -1420,7 +1465,10 @@ def test_cli_bad_values_are_named(cli_sandbox, argv, names):
     listing = sorted(p.name for p in cli_sandbox.iterdir())
     kind, code, stderr = run_cli(argv)
     lines = [line for line in stderr.splitlines() if line.strip() and "[torchrl]" not in line]
-    assert (kind, code) == ("returned", 2)
-    assert len(lines) == 1 and lines[0].startswith(f"torchrl-core {argv[0]}: error: ")
-    assert names in lines[0]
+    assert code == 2
+    if kind == "returned":  # refused by the command: one line
+        assert len(lines) == 1 and lines[0].startswith(f"torchrl-core {argv[0]}: error: ")
+    else:  # refused while tyro built a nested config: its boxed message, status 2
+        assert kind == "exit" and "Error parsing" in stderr
+    assert names in " ".join(stderr.split())
     assert sorted(p.name for p in cli_sandbox.iterdir()) == listing

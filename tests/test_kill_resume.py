@@ -112,8 +112,8 @@ def test_generation_killed_and_rerun_gives_the_same_datasets(demos, tmp_path):
 
 
 def test_stage1_killed_and_resumed_matches_uninterrupted(demos, tmp_path):
-    common = ["train-encoder", "--data", str(demos), "--preset", "state", "--batch-size", "8"]
-    common += ["--num-negatives", "4", "--steps", "120", "--checkpoint-every", "20"]
+    common = ["train-encoder", "--data", str(demos), "--scale", "state", "--batch-size", "8"]
+    common += ["--num-negatives", "4", "--max-steps", "120", "--checkpoint-every", "20"]
     common += ["--eval-fraction", "0", "--logger", "", "--no-progress"]
     _run(common + ["--out", str(tmp_path / "ref")])
     out = tmp_path / "killed"
@@ -126,7 +126,7 @@ def test_stage1_killed_and_resumed_matches_uninterrupted(demos, tmp_path):
 
 def test_stage3_killed_and_resumed_matches_uninterrupted(demos, tmp_path):
     common = ["train-policy", "--data", str(demos), "--backbone", "dp3", "--goal", "none"]
-    common += ["--obs", "state", "--down-dims", "16", "32", "--horizon", "8"]
+    common += ["--obs", "state", "--overrides", '{"down_dims": [16, 32]}', "--horizon", "8"]
     common += ["--n-action-steps", "4", "--epochs", "6", "--batch-size", "16"]
     common += ["--checkpoint-every", "1", "--eval-every", "3", "--eval-episodes", "1"]
     common += ["--eval-envs", "1", "--eval-max-steps", "10", "--logger", "", "--no-progress"]

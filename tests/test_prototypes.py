@@ -348,4 +348,6 @@ def test_cli_build_prototypes(setup, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main([*base, "--method", "median"])
     assert exc.value.code == 2
-    assert "invalid choice: 'median'" in capsys.readouterr().err
+    assert "invalid choice 'median' for argument '--method'" in " ".join(
+        capsys.readouterr().err.split()
+    )

@@ -68,7 +68,7 @@ WORK = Path(tempfile.mkdtemp())  # demos, the encoder run and the bank go here
 # ## Parameters
 # Tiny by default so that the notebook runs in about a minute. **For a real run**, generate ~50
 # action-free demos (`NUM_DEMOS = 50`), train Stage I for minutes rather than seconds
-# (`STAGE1_STEPS = 2000`, or use `torchrl-core train-encoder --preset cpu --minutes 5`), and keep
+# (`STAGE1_STEPS = 2000`, or use `torchrl-core train-encoder --scale cpu --max-minutes 5`), and keep
 # the library's prototype defaults (`NUM_CLUSTERS, TOP_K = 8, 3`).
 
 # %%

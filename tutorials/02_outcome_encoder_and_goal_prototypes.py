@@ -76,7 +76,7 @@ _ = torch.manual_seed(0)
 # ## Parameters
 # The defaults are **tiny**, so that the notebook runs in about a minute on a CPU. For a real
 # run, use point clouds (`OBS_KEY = "point_cloud"`, the `"cpu"` encoder preset), ~50 action-free
-# demos per task, and a few thousand steps: `torchrl-core train-encoder --preset cpu --minutes 5`
+# demos per task, and a few thousand steps: `torchrl-core train-encoder --scale cpu --max-minutes 5`
 # does exactly that (see `docs/stage1_outcome_encoder.md`).
 
 # %%

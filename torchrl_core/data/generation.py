@@ -56,7 +56,7 @@ from torchrl_core.envs.metaworld import (
     _check_obs_modes,
     make_metaworld_env,
 )
-from torchrl_core.envs.point_cloud import DEFAULT_CROP_BOX, FPS_BACKENDS, check_crop_box
+from torchrl_core.envs.point_cloud import DEFAULT_CROP_BOX, FPS_BACKENDS, CropBox, check_crop_box
 from torchrl_core.tasks import resolve_task_name, task_id
 
 __all__ = [
@@ -136,6 +136,21 @@ class ObservationConfig:
 
     Validated at construction, so that bad settings fail before any worker starts.
 
+    Attributes:
+        obs: observation modes to store (:data:`~torchrl_core.envs.OBS_MODES`).
+        num_points: points per cloud, farthest-point sampled (a prefix keeps the FPS order).
+        camera: Meta-World camera for point clouds and pixels.
+        image_size: render size in pixels.
+        remove_robot: remove the robot from the observations (embodiment-free demos): its
+            points from the clouds, its hand and gripper entries from ``state`` (zeroed).
+        include_goal: add the goal position to ``state``.
+        goal_marker: draw the goal site in point clouds and pixels (the goal visible, as in
+            DP3's renders).
+        crop_box: the point-cloud crop: ``"workspace"`` (objects and gripper), ``"table"``
+            (the whole table and the robot's base, the crop before the point-cloud gate), or
+            ``((x0, x1), (y0, y1), (z0, z1))`` in metres; stored as the box.
+        fps_backend: farthest point sampling's implementation (:data:`FPS_BACKENDS`).
+
     Examples:
         >>> cfg = ObservationConfig(obs=("state",))
         >>> cfg.obs, cfg.num_points
@@ -155,7 +170,7 @@ class ObservationConfig:
     remove_robot: bool = False
     include_goal: bool = False
     goal_marker: bool = False
-    crop_box: tuple[tuple[float, float], ...] = DEFAULT_CROP_BOX
+    crop_box: CropBox = DEFAULT_CROP_BOX
     fps_backend: str = "auto"
 
     def __post_init__(self) -> None:

@@ -13,9 +13,11 @@ from torchrl_core.envs.metaworld import (
     make_metaworld_env,
 )
 from torchrl_core.envs.point_cloud import (
+    CROP_BOXES,
     DEFAULT_CROP_BOX,
     TABLE_CROP_BOX,
     WORKSPACE_CROP_BOX,
+    CropBox,
     DepthCamera,
     crop_points,
     farthest_point_sample,
@@ -32,7 +34,9 @@ from torchrl_core.tasks import (  # the task table, re-exported beside the envs 
 
 __all__ = [
     "ALL_TASKS",
+    "CROP_BOXES",
     "DEFAULT_CROP_BOX",
+    "CropBox",
     "DMC_OBS_MODES",
     "MAX_EPISODE_STEPS",
     "METAWORLD_CAMERAS",

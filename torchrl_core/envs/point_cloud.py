@@ -18,7 +18,9 @@ import mujoco  # isort: skip
 import numpy as np
 
 __all__ = [
+    "CROP_BOXES",
     "DEFAULT_CROP_BOX",
+    "CropBox",
     "TABLE_CROP_BOX",
     "WORKSPACE_CROP_BOX",
     "FPS_BACKENDS",
@@ -41,6 +43,16 @@ TABLE_CROP_BOX: tuple[tuple[float, float], ...] = ((-0.6, 0.6), (0.2, 1.2), (0.0
 WORKSPACE_CROP_BOX: tuple[tuple[float, float], ...] = ((-0.5, 0.5), (0.3, 1.0), (0.005, 0.7))
 #: The crop box of :func:`~torchrl_core.envs.make_metaworld_env` and the demo generator.
 DEFAULT_CROP_BOX = WORKSPACE_CROP_BOX
+#: The boxes by name: :func:`check_crop_box` (and every ``crop_box=`` argument) accepts these.
+CROP_BOXES: dict[str, tuple[tuple[float, float], ...]] = {
+    "workspace": WORKSPACE_CROP_BOX,
+    "table": TABLE_CROP_BOX,
+}
+#: A crop box: a name of :data:`CROP_BOXES`, or ``((x0, x1), (y0, y1), (z0, z1))``.
+CropBox = (
+    Literal["workspace", "table"]
+    | tuple[tuple[float, float], tuple[float, float], tuple[float, float]]
+)
 
 FPS_BACKENDS = ("auto", "fpsample", "numpy", "torch")
 
@@ -111,12 +123,29 @@ def unproject_depth(
     return np.ascontiguousarray(_unproject_rows(depth, rays, cam_pos, cam_mat).T)
 
 
-def check_crop_box(crop_box: Sequence[Sequence[float]]) -> tuple[tuple[float, float], ...]:
-    """Validates ``((x0, x1), (y0, y1), (z0, z1))`` (each low < high) and returns it as floats.
+def check_crop_box(
+    crop_box: str | Sequence[Sequence[float]],
+) -> tuple[tuple[float, float], ...]:
+    """Validates ``((x0, x1), (y0, y1), (z0, z1))`` (each low < high), or the name of one of
+    :data:`CROP_BOXES`, and returns the box as floats.
 
     Raises:
-        ValueError: if ``crop_box`` is not three finite (low, high) pairs with low < high.
+        ValueError: if ``crop_box`` is not three finite (low, high) pairs with low < high, or
+            an unknown name.
+
+    Examples:
+        >>> check_crop_box("workspace") == WORKSPACE_CROP_BOX
+        True
+        >>> check_crop_box(((0, 1), (0, 1), (0, 1)))
+        ((0.0, 1.0), (0.0, 1.0), (0.0, 1.0))
     """
+    if isinstance(crop_box, str):
+        if crop_box not in CROP_BOXES:
+            raise ValueError(
+                f"unknown crop box {crop_box!r}; accepted names: {', '.join(CROP_BOXES)}, or "
+                "((x0, x1), (y0, y1), (z0, z1))."
+            )
+        return CROP_BOXES[crop_box]
     try:
         box = np.asarray(crop_box, dtype=np.float64)
     except (TypeError, ValueError):

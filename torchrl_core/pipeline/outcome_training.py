@@ -27,6 +27,7 @@ from torchrl import torchrl_logger
 from torchrl.data import ReplayBuffer, TensorStorage
 
 from torchrl_core._io import atomic_write_text
+from torchrl_core._validation import check_int, check_number
 from torchrl_core.data.dataset import DemoDataset, find_demo_datasets, read_metadata
 from torchrl_core.data.terminal_sampler import (
     DEFAULT_TERMINAL_WINDOW,
@@ -187,11 +188,17 @@ class OutcomeTrainingConfig:
         self.device = check_device_name(self.device)
         if not 0.0 <= self.eval_fraction < 1.0:
             raise ValueError(f"eval_fraction must be in [0, 1), got {self.eval_fraction}.")
-        for name in ("batch_size", "max_steps", "log_every", "checkpoint_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
-        if self.num_points is not None and self.num_points < 1:
-            raise ValueError(f"num_points must be >= 1, got {self.num_points}.")
+        counts = ("batch_size", "max_steps", "log_every", "checkpoint_every", "window")
+        for name in (*counts, "num_negatives", "num_step_frames"):
+            check_int(getattr(self, name), name, minimum=1)
+        if self.num_points is not None:
+            check_int(self.num_points, "num_points", minimum=1)
+        for name in ("lr", "temperature"):
+            check_number(getattr(self, name), name, positive=True)
+        for name in ("weight_decay", "lambda_nce", "lambda_ttg", "lambda_term"):
+            check_number(getattr(self, name), name, minimum=0.0)
+        if self.max_minutes is not None:
+            check_number(self.max_minutes, "max_minutes", positive=True)
         if self.tasks is not None:
             self.tasks = [resolve_task_name(t) for t in self.tasks]
 

@@ -27,7 +27,7 @@ from torch import nn
 from torchrl import torchrl_logger
 
 from torchrl_core._io import atomic_torch_save, atomic_write_text, load_torch_file
-from torchrl_core._validation import check_int
+from torchrl_core._validation import check_int, check_number
 from torchrl_core.data import ChunkWindowBuffer, DemoDataset
 from torchrl_core.data.dataset import find_demo_datasets, read_metadata
 from torchrl_core.data.generation import SEED_OFFSETS
@@ -189,6 +189,14 @@ class PolicyTrainingConfig:
         for name in (*counts, "log_every", "checkpoint_every"):
             check_int(getattr(self, name), name, minimum=1)
         check_int(self.eval_every, "eval_every (0: no evaluation)", minimum=0)
+        check_int(self.warmup_steps, "warmup_steps", minimum=0)
+        check_number(self.lr, "lr", positive=True)
+        check_number(self.weight_decay, "weight_decay", minimum=0.0)
+        check_number(self.ema_power, "ema_power", positive=True)
+        if not 0.0 <= check_number(self.ema_max_decay, "ema_max_decay") < 1.0:
+            raise ValueError(f"ema_max_decay must be in [0, 1), got {self.ema_max_decay}.")
+        if self.max_minutes is not None:
+            check_number(self.max_minutes, "max_minutes", positive=True)
         if self.max_demos is not None:
             check_int(self.max_demos, "max_demos", minimum=1)
         source = self.policy.goal_source

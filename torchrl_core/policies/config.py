@@ -217,6 +217,15 @@ class PolicyConfig:
                 f"unknown model-size override(s) {sorted(unknown)}; accepted: "
                 f"{sorted(POLICY_PRESETS['cpu'])}."
             )
+        for name, value in self.overrides.items():
+            sizes = tuple(value) if isinstance(value, (list, tuple)) else (value,)
+            if not sizes or any(
+                isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in sizes
+            ):
+                raise ValueError(
+                    f"overrides[{name!r}] must be a positive integer or a list of them, got "
+                    f"{value!r}."
+                )
         backbone = BACKBONES[self.backbone]
         if self.dispersive_weight < 0 or (
             self.dispersive_weight and "dispersive_weight" not in backbone.options
