@@ -19,6 +19,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "torchrl_core"
 
 #: the first component under torchrl_core -> its layer
 LAYERS = {
+    "errors": 0,
     "tasks": 0,
     "configs": 0,
     "_validation": 0,

@@ -8,16 +8,18 @@ from __future__ import annotations
 
 import torch
 
+from torchrl_core.errors import InputError, InputTypeError
+
 
 def check_condition(owner: str, condition: torch.Tensor, key) -> torch.Size:
     """Validates a ``[*B, C]`` condition and returns its batch shape ``*B``."""
     if not isinstance(condition, torch.Tensor) or condition.ndim < 1:
-        raise ValueError(
+        raise InputError(
             f"{owner}: the condition {key!r} must be a tensor [*B, C], got "
             f"{getattr(condition, 'shape', type(condition).__name__)}."
         )
     if not condition.is_floating_point():
-        raise TypeError(
+        raise InputTypeError(
             f"{owner}: the condition {key!r} must be floating point, got {condition.dtype}."
         )
     return condition.shape[:-1]
@@ -29,7 +31,7 @@ def check_chunk(
     """Validates a ``[*B, H, A]`` action chunk against the configured ``H``, ``A`` and ``*B``."""
     expected = (*batch, horizon, action_dim)
     if tuple(chunk.shape) != expected:
-        raise ValueError(
+        raise InputError(
             f"{owner}: the action chunk {key!r} has shape {tuple(chunk.shape)}, expected "
             f"{expected} ([*B, horizon={horizon}, action_dim={action_dim}], *B from the condition)."
         )
@@ -42,7 +44,7 @@ def check_pad_mask(
     if mask.shape == (*batch, horizon, 1):
         mask = mask.squeeze(-1)
     if tuple(mask.shape) != (*batch, horizon):
-        raise ValueError(
+        raise InputError(
             f"{owner}: the pad mask {key!r} has shape {tuple(mask.shape)}, expected "
             f"{(*batch, horizon)} (true on padded steps)."
         )

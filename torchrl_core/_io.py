@@ -52,6 +52,8 @@ from typing import Any, BinaryIO
 import torch
 from torchrl import torchrl_logger
 
+from torchrl_core.errors import InputError, InputFileNotFoundError
+
 __all__ = [
     "CHECKSUM_KEY",
     "SKIP_VERIFY_ENV",
@@ -82,11 +84,12 @@ _CHUNK = 8 << 20
 _ZIP_MAGIC = b"PK\x03\x04"
 
 
-class IntegrityError(ValueError):
+class IntegrityError(InputError):
     """A file is incomplete, corrupted, or of another format version than this code reads.
 
     The message names the file, what was expected and what was found, and what to do
-    (regenerate, retrain, delete the run folder, ``--overwrite``). A :class:`ValueError`.
+    (regenerate, retrain, delete the run folder, ``--overwrite``). A
+    :class:`~torchrl_core.errors.InputError`, hence a :class:`ValueError`.
 
     Examples:
         >>> import os, tempfile
@@ -365,7 +368,7 @@ def verify_torch_file(
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"no {what} at {str(path)!r}.")
+        raise InputFileNotFoundError(f"no {what} at {str(path)!r}.")
     if not verification_enabled(verify):
         return False
     unsigned = (
@@ -516,7 +519,7 @@ def load_torch_file(
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"no {what} at {str(path)!r}.")
+        raise InputFileNotFoundError(f"no {what} at {str(path)!r}.")
     verify_torch_file(path, what=what, fix=fix, verify=verify)  # before anything is unpickled
     try:
         payload = torch.load(path, map_location=map_location, weights_only=weights_only)

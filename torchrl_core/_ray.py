@@ -12,6 +12,8 @@ from collections.abc import Callable, Iterable, Iterator
 from types import ModuleType
 from typing import Any
 
+from torchrl_core.errors import MissingDependencyError, RunError
+
 
 def _import_ray(
     what: str = "the 'ray' evaluation backend",
@@ -42,7 +44,7 @@ def _import_ray(
     try:
         import ray
     except ImportError as err:
-        raise ImportError(
+        raise MissingDependencyError(
             f"{what} needs Ray, which is not installed: `pip install ray` or "
             f'`pip install "torchrl-core[ray]"` (an optional dependency). Without it, use '
             f"{instead}."
@@ -101,7 +103,7 @@ def ordered_actor_map(
         try:
             answers = ray.get([getattr(actor, ready).remote() for actor in actors])
         except ray.exceptions.RayError as err:
-            raise RuntimeError(
+            raise RunError(
                 f"{name}: the actors could not be built (is torchrl_core importable where Ray "
                 "runs them, and are their arguments picklable?)"
             ) from err
@@ -141,7 +143,7 @@ def ordered_actor_map(
                 if not given_up:
                     continue
             except ray.exceptions.RayTaskError as err:  # the item's code raised: not a lost actor
-                raise RuntimeError(f"{name}: {item!r} raised in actor {idx}") from err
+                raise RunError(f"{name}: {item!r} raised in actor {idx}") from err
             else:
                 window.popleft()
             position += 1

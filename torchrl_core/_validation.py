@@ -14,6 +14,8 @@ from typing import Any
 
 import torch
 
+from torchrl_core.errors import InputError, InputTypeError
+
 __all__: list[str] = []
 
 
@@ -31,11 +33,11 @@ def check_int(
 ) -> int:
     """``value`` as an ``int`` (Python or NumPy integer, not a bool or a float) in range."""
     if isinstance(value, bool):
-        raise TypeError(f"{_prefix(owner)}{name} must be an integer, got the bool {value!r}.")
+        raise InputTypeError(f"{_prefix(owner)}{name} must be an integer, got the bool {value!r}.")
     try:
         number = operator.index(value)
     except TypeError:
-        raise TypeError(
+        raise InputTypeError(
             f"{_prefix(owner)}{name} must be an integer, got {value!r} ({type(value).__name__})."
         ) from None
     if (minimum is not None and number < minimum) or (maximum is not None and number > maximum):
@@ -45,7 +47,7 @@ def check_int(
             need = f"<= {maximum}"
         else:
             need = f"in [{minimum}, {maximum}]"
-        raise ValueError(f"{_prefix(owner)}{name} must be an integer {need}, got {number}.")
+        raise InputError(f"{_prefix(owner)}{name} must be an integer {need}, got {number}.")
     return number
 
 
@@ -59,14 +61,14 @@ def check_number(
 ) -> float:
     """``value`` as a finite ``float`` (not a bool), ``>= minimum`` and ``> 0`` if ``positive``."""
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(
+        raise InputTypeError(
             f"{_prefix(owner)}{name} must be a number, got {value!r} ({type(value).__name__})."
         )
     number = float(value)
     low = (minimum is not None and number < minimum) or (positive and number <= 0)
     if not math.isfinite(number) or low:
         need = " > 0" if positive else (f" >= {minimum}" if minimum is not None else "")
-        raise ValueError(f"{_prefix(owner)}{name} must be a finite number{need}, got {value!r}.")
+        raise InputError(f"{_prefix(owner)}{name} must be a finite number{need}, got {value!r}.")
     return number
 
 
@@ -76,7 +78,7 @@ def check_nested_key(key: Any, name: str, *, owner: str | None = None) -> Any:
         isinstance(key, tuple) and key and all(isinstance(k, str) and k for k in key)
     )
     if not ok:
-        raise TypeError(
+        raise InputTypeError(
             f"{_prefix(owner)}{name} must be a tensordict key (a non-empty str or a tuple of "
             f"them, e.g. 'point_cloud' or ('next', 'point_cloud')), got {key!r}."
         )
@@ -86,11 +88,11 @@ def check_nested_key(key: Any, name: str, *, owner: str | None = None) -> Any:
 def check_tensor(value: Any, name: str, *, owner: str | None = None) -> torch.Tensor:
     """``value`` must be a tensor with data (not on the ``"meta"`` device)."""
     if not isinstance(value, torch.Tensor):
-        raise TypeError(
+        raise InputTypeError(
             f"{_prefix(owner)}{name} must be a torch.Tensor, got {type(value).__name__}."
         )
     if value.device.type == "meta":
-        raise ValueError(
+        raise InputError(
             f"{_prefix(owner)}{name}: on the 'meta' device (a shape without data); "
             "materialise it on a real device first (e.g. .to_empty(device='cpu') and load "
             "its values)."
@@ -102,7 +104,7 @@ def check_module_has_data(module: torch.nn.Module, name: str, *, owner: str | No
     """Refuses a module whose parameters or buffers are on the ``"meta"`` device."""
     for tensor in (*module.parameters(), *module.buffers()):
         if tensor.device.type == "meta":
-            raise ValueError(
+            raise InputError(
                 f"{_prefix(owner)}{name} has parameters on the 'meta' device (no weights); "
                 "load its weights (e.g. load_outcome_encoder) or move it with .to_empty()."
             )
@@ -116,13 +118,15 @@ def integer_ids(value: Any, name: str, *, owner: str | None = None) -> torch.Ten
     """
     ids = check_tensor(value, name, owner=owner)
     if ids.dtype == torch.bool or ids.is_complex():
-        raise TypeError(f"{_prefix(owner)}{name} must hold integer ids, got dtype {ids.dtype}.")
+        raise InputTypeError(
+            f"{_prefix(owner)}{name} must hold integer ids, got dtype {ids.dtype}."
+        )
     if ids.is_floating_point():
         finite = torch.isfinite(ids)
         whole = finite & (ids == ids.round())
         if not bool(whole.all()):
             bad = ids[~whole].flatten()[:5].tolist()
-            raise ValueError(
+            raise InputError(
                 f"{_prefix(owner)}{name} must hold integer ids, got non-integer value(s) {bad} "
                 f"(dtype {ids.dtype})."
             )

@@ -32,6 +32,7 @@ from tyro.constructors import ConstructorRegistry, PrimitiveConstructorSpec, Pri
 import torchrl_core
 from torchrl_core._validation import check_int
 from torchrl_core.data import ObservationConfig
+from torchrl_core.errors import InputError, OutputExistsError, RunError, TorchRLCoreError
 from torchrl_core.pipeline.outcome_training import TRAINING_PRESETS, OutcomeTrainingConfig
 from torchrl_core.pipeline.policy_training import PolicyTrainingConfig
 
@@ -293,7 +294,7 @@ class BuildPrototypes:
         from torchrl_core.pipeline import build_prototype_bank
 
         if os.path.exists(self.out) and not self.overwrite:
-            raise FileExistsError(f"{self.out} already exists; pass --overwrite to replace it.")
+            raise OutputExistsError(f"{self.out} already exists; pass --overwrite to replace it.")
         encoder, config, extra = load_outcome_encoder(self.encoder)
         encoder.eval().requires_grad_(False)
         stage1 = extra.get("stage1") or {}
@@ -439,7 +440,7 @@ class Evaluate:
         try:
             bundle = load_policy(self.policy, map_location=resolve_device(self.device))
         except (pickle.UnpicklingError, EOFError) as err:  # garbage where a policy.pt should be
-            raise ValueError(f"{self.policy!r} is not a readable policy file: {err}") from err
+            raise InputError(f"{self.policy!r} is not a readable policy file: {err}") from err
         results = {}
         for task in self.tasks or bundle.tasks:
             res = bundle.evaluate(
@@ -485,7 +486,7 @@ def _executor_options(items: Sequence[str]) -> dict[str, Any]:
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or not key:
-            raise ValueError(f"--executor-option expects KEY=VALUE, got {item!r}.")
+            raise InputError(f"--executor-option expects KEY=VALUE, got {item!r}.")
         try:
             options[key] = json.loads(value)
         except json.JSONDecodeError:
@@ -550,7 +551,7 @@ class Study:
         out = self.out or os.path.join("runs", cfg.name)
         unknown = sorted(set(self.only or ()) - set(cfg.methods))
         if unknown:  # before run_study creates the study folder
-            raise ValueError(f"--only: methods {unknown} are not in the study's {cfg.methods}.")
+            raise InputError(f"--only: methods {unknown} are not in the study's {cfg.methods}.")
         result = run_study(
             cfg,
             out,
@@ -566,7 +567,7 @@ class Study:
     def _executor(self, out: str) -> Any:
         if self.executor == "none":
             if self.executor_option:
-                raise ValueError("--executor-option needs --executor processes, local or slurm.")
+                raise InputError("--executor-option needs --executor processes, local or slurm.")
             return None
         from torchrl_core.pipeline.study_executors import make_study_executor
 
@@ -576,7 +577,7 @@ class Study:
                 self.executor, folder, **_executor_options(self.executor_option)
             )
         except ImportError as err:  # submitit missing: the message says what to install
-            raise RuntimeError(str(err)) from err
+            raise RunError(str(err)) from err
 
 
 @dataclass
@@ -778,19 +779,10 @@ def _one_line(err: BaseException) -> str:
     return " ".join(str(text).split()) or type(err).__name__
 
 
-# The errors that are bad input, reported on one line: the library raises these types (with a
-# message that names the argument and what it accepts) and the OS raises OSError for a missing,
-# unreadable or unwritable file. Anything else is a bug and keeps its traceback.
-_INPUT_ERRORS = (
-    ValueError,
-    OSError,
-    KeyError,
-    RuntimeError,
-    FloatingPointError,
-    EOFError,
-    pickle.UnpicklingError,  # a torch file that is not one
-    ImportError,  # an optional extra that is not installed
-)
+# Reported on one line: what the library raises on purpose (a message that names the argument,
+# file or key and what it accepts) and the OS's errors for a missing, unreadable or unwritable
+# file. Anything else is a bug and keeps its traceback.
+_INPUT_ERRORS = (TorchRLCoreError, OSError)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -37,6 +37,13 @@ from torchrl_core._validation import (
     check_int,
     check_tensor,
 )
+from torchrl_core.errors import (
+    InputError,
+    InputFileNotFoundError,
+    InputTypeError,
+    OutputExistsError,
+    UnknownKeyError,
+)
 from torchrl_core.modules.outcome import encoder_fingerprint
 from torchrl_core.tasks import resolve_task_name, task_id
 
@@ -125,29 +132,29 @@ class GoalPrototypeFit:
 
 def _check_embeddings(embeddings: Any) -> torch.Tensor:
     if not isinstance(embeddings, torch.Tensor):
-        raise TypeError(f"embeddings must be a torch.Tensor, got {type(embeddings).__name__}.")
+        raise InputTypeError(f"embeddings must be a torch.Tensor, got {type(embeddings).__name__}.")
     check_tensor(embeddings, "embeddings")
     if embeddings.ndim != 2:
-        raise ValueError(
+        raise InputError(
             f"embeddings must be a 2-D [N, D] tensor, got shape {tuple(embeddings.shape)}."
         )
     if embeddings.shape[0] == 0 or embeddings.shape[1] == 0:
-        raise ValueError(
+        raise InputError(
             f"embeddings is empty (shape {tuple(embeddings.shape)}); a goal prototype needs at "
             "least one successful terminal embedding."
         )
     if not embeddings.is_floating_point():
-        raise ValueError(f"embeddings must be floating point, got {embeddings.dtype}.")
+        raise InputError(f"embeddings must be floating point, got {embeddings.dtype}.")
     if not bool(torch.isfinite(embeddings).all()):
         bad = int((~torch.isfinite(embeddings)).any(-1).sum())
-        raise ValueError(f"embeddings hold non-finite values (NaN or inf) in {bad} row(s).")
+        raise InputError(f"embeddings hold non-finite values (NaN or inf) in {bad} row(s).")
     return embeddings
 
 
 def _normalise(v: torch.Tensor, what: str) -> torch.Tensor:
     norm = v.norm(dim=-1, keepdim=True)
     if bool((norm.double() < _NORM_EPS).any()):  # in float64: 1e-12 is 0 in float16
-        raise ValueError(
+        raise InputError(
             f"{what} has zero norm and cannot be L2-normalised (the embeddings cancel out)."
         )
     return v / norm
@@ -198,10 +205,10 @@ def fit_goal_prototype(
     """
     x = _check_embeddings(embeddings)
     if not isinstance(method, str) or method not in PROTOTYPE_METHODS:
-        raise ValueError(f"unknown method {method!r}; accepted values: {PROTOTYPE_METHODS}.")
+        raise InputError(f"unknown method {method!r}; accepted values: {PROTOTYPE_METHODS}.")
     check_int(seed, "seed", minimum=0)
     if seed > _MAX_SEED:  # scikit-learn's random_state range
-        raise ValueError(f"seed must be an integer in [0, {_MAX_SEED}], got {seed}.")
+        raise InputError(f"seed must be an integer in [0, {_MAX_SEED}], got {seed}.")
     if n_init != "auto":
         check_int(n_init, "n_init", minimum=1)
     n = x.shape[0]
@@ -215,12 +222,12 @@ def fit_goal_prototype(
     check_int(num_clusters, "num_clusters", minimum=1)
     check_int(top_k, "top_k", minimum=1)
     if num_clusters > n:
-        raise ValueError(
+        raise InputError(
             f"num_clusters K={num_clusters} is larger than the number of embeddings N={n}; "
             f"choose num_clusters <= {n}."
         )
     if top_k > num_clusters:
-        raise ValueError(
+        raise InputError(
             f"top_k={top_k} is larger than num_clusters={num_clusters}; choose top_k in "
             f"[1, {num_clusters}]."
         )
@@ -320,7 +327,7 @@ def build_goal_prototype(
         >>> build_goal_prototype(z, num_clusters=10)
         Traceback (most recent call last):
         ...
-        ValueError: num_clusters K=10 is larger than the number of embeddings N=9; choose num_clusters <= 9.
+        torchrl_core.errors.InputError: num_clusters K=10 is larger than the number of embeddings N=9; choose num_clusters <= 9.
     """
     fit = fit_goal_prototype(
         embeddings, method=method, num_clusters=num_clusters, top_k=top_k, seed=seed, n_init=n_init
@@ -343,7 +350,7 @@ def _plain(value: Any) -> Any:
         return str(value)
     if value is None or isinstance(value, (str, int, float, bool, torch.Tensor)):
         return value
-    raise TypeError(f"metadata value {value!r} ({type(value).__name__}) is not a plain type.")
+    raise InputTypeError(f"metadata value {value!r} ({type(value).__name__}) is not a plain type.")
 
 
 class GoalPrototypeBank:
@@ -396,26 +403,26 @@ class GoalPrototypeBank:
             ("metadata", metadata),
         ):
             if value is not None and not isinstance(value, Mapping):
-                raise TypeError(f"{what} must be a mapping, got {type(value).__name__}.")
+                raise InputTypeError(f"{what} must be a mapping, got {type(value).__name__}.")
         if not prototypes:
-            raise ValueError("a GoalPrototypeBank needs at least one task.")
+            raise InputError("a GoalPrototypeBank needs at least one task.")
         protos: dict[str, torch.Tensor] = {}
         for task, proto in prototypes.items():
             name = resolve_task_name(task)
             if name in protos:
-                raise ValueError(f"task {name!r} is given twice (as {task!r}).")
+                raise InputError(f"task {name!r} is given twice (as {task!r}).")
             if not isinstance(proto, torch.Tensor) or proto.ndim != 1 or proto.numel() == 0:
-                raise ValueError(
+                raise InputError(
                     f"the prototype of {name!r} must be a non-empty 1-D [D] tensor, got "
                     f"{getattr(proto, 'shape', type(proto).__name__)}."
                 )
             check_tensor(proto, f"the prototype of {name!r}")
             if not bool(torch.isfinite(proto).all()):
-                raise ValueError(f"the prototype of {name!r} holds non-finite values.")
+                raise InputError(f"the prototype of {name!r} holds non-finite values.")
             protos[name] = proto.detach()
         dims = {p.shape[0] for p in protos.values()}
         if len(dims) != 1:
-            raise ValueError(
+            raise InputError(
                 f"prototypes have different sizes: { {t: p.shape[0] for t, p in protos.items()} }."
             )
         self._dim = dims.pop()
@@ -424,10 +431,10 @@ class GoalPrototypeBank:
         for task, c in (centres or {}).items():
             name = resolve_task_name(task)
             if name not in self._prototypes:
-                raise ValueError(f"centres given for {name!r}, which has no prototype.")
+                raise InputError(f"centres given for {name!r}, which has no prototype.")
             check_tensor(c, f"the centres of {name!r}")
             if c.ndim != 2 or c.shape[1] != self._dim or c.shape[0] == 0:
-                raise ValueError(
+                raise InputError(
                     f"the centres of {name!r} must be [k, {self._dim}], got {tuple(c.shape)}."
                 )
             self._centres[name] = c.detach()
@@ -442,7 +449,7 @@ class GoalPrototypeBank:
         except (ValueError, TypeError, AttributeError):
             name = None
         if name not in self._prototypes:
-            raise KeyError(
+            raise UnknownKeyError(
                 f"no goal prototype for task {task!r}; this bank holds: {', '.join(self.tasks)}."
             )
         return name
@@ -499,7 +506,7 @@ class GoalPrototypeBank:
         """The prototypes of ``tasks`` (default: :attr:`tasks`) stacked, ``[len(tasks), D]``."""
         tasks = self.tasks if tasks is None else tasks
         if isinstance(tasks, str):
-            raise TypeError("as_tensor takes a sequence of task names, not one name.")
+            raise InputTypeError("as_tensor takes a sequence of task names, not one name.")
         return torch.stack([self[t] for t in tasks]) if tasks else torch.empty(0, self._dim)
 
     def by_task_id(self) -> dict[int, torch.Tensor]:
@@ -519,9 +526,9 @@ class GoalPrototypeBank:
         stored = self.encoder_fingerprint
         actual = encoder_fingerprint(encoder)
         if stored is None:
-            raise ValueError(f"{where} records no encoder fingerprint; cannot check the encoder.")
+            raise InputError(f"{where} records no encoder fingerprint; cannot check the encoder.")
         if stored != actual:
-            raise ValueError(
+            raise InputError(
                 f"{where} was built with another encoder (fingerprint {stored!r}, this encoder "
                 f"has {actual!r}); rebuild the prototypes with `torchrl-core build-prototypes`."
             )
@@ -541,13 +548,13 @@ class GoalPrototypeBank:
         path = Path(path)
         if path.exists():
             if not overwrite:
-                raise FileExistsError(
+                raise OutputExistsError(
                     f"{path} already exists; pass overwrite=True (CLI: --overwrite) to replace it."
                 )
             try:
                 _read_bank_file(path)
             except ValueError as err:
-                raise FileExistsError(
+                raise OutputExistsError(
                     f"{path} exists and is not a goal-prototype bank; refusing to replace it "
                     "even with overwrite. Choose another output path."
                 ) from err
@@ -600,25 +607,25 @@ _REBUILD = "Delete it and build it again (`torchrl-core build-prototypes`)."
 
 def _read_bank_file(path: Path, map_location: Any = "cpu") -> dict[str, Any]:
     if not path.is_file():
-        raise FileNotFoundError(f"no goal-prototype file at {str(path)!r}.")
+        raise InputFileNotFoundError(f"no goal-prototype file at {str(path)!r}.")
     verify_torch_file(path, what="goal-prototype file", fix=_REBUILD)  # before unpickling
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # garbage raises UnpicklingError, EOFError, RuntimeError...
-        raise ValueError(f"{str(path)!r} is not a readable torch file: {err}") from err
+        raise InputError(f"{str(path)!r} is not a readable torch file: {err}") from err
     found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
     if found != PROTOTYPE_FORMAT:
-        raise ValueError(
+        raise InputError(
             f"{str(path)!r} is not a goal-prototype bank (format {found!r}, expected "
             f"{PROTOTYPE_FORMAT!r}); write one with GoalPrototypeBank.save or "
             "`torchrl-core build-prototypes`."
         )
     version = payload.get("format_version")
     if version != PROTOTYPE_FORMAT_VERSION:
-        raise ValueError(
+        raise InputError(
             f"{str(path)!r} has format_version {version!r}; this version of torchrl_core reads "
             f"only version {PROTOTYPE_FORMAT_VERSION}. {_REBUILD}"
         )
     if not isinstance(payload.get("prototypes"), dict) or not payload["prototypes"]:
-        raise ValueError(f"{str(path)!r} holds no prototypes.")
+        raise InputError(f"{str(path)!r} holds no prototypes.")
     return payload

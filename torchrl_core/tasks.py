@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import difflib
 
+from torchrl_core.errors import InputError, InputTypeError
+
 __all__ = [
     "ALL_TASKS",
     "TASK_GROUPS",
@@ -112,7 +114,7 @@ def resolve_task_name(task: str) -> str:
         'drawer-open-v3'
     """
     if not isinstance(task, str):
-        raise TypeError(f"task must be a string, got {type(task).__name__}")
+        raise InputTypeError(f"task must be a string, got {type(task).__name__}")
     name = task.strip().lower().replace("_", "-")
     if not name.endswith("-v3"):
         name = f"{name}-v3"
@@ -120,7 +122,7 @@ def resolve_task_name(task: str) -> str:
         return name
     close = difflib.get_close_matches(name, ALL_TASKS, n=3)
     hint = f" Did you mean {', '.join(close)}?" if close else ""
-    raise ValueError(
+    raise InputError(
         f"Unknown Meta-World task {task!r}.{hint} Accepted tasks (with or without '-v3'): "
         f"{', '.join(t[:-3] for t in ALL_TASKS)}."
     )
@@ -140,7 +142,7 @@ def task_id(task: str) -> int:
         >>> task_id("drawer-opn")  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        ValueError: Unknown Meta-World task 'drawer-opn'. Did you mean drawer-open-v3, ...
+        torchrl_core.errors.InputError: Unknown Meta-World task 'drawer-opn'. Did you mean drawer-open-v3, ...
     """
     return ALL_TASKS.index(resolve_task_name(task))
 

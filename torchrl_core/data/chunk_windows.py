@@ -21,6 +21,7 @@ from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers import Sequence
 
 from torchrl_core.data.dataset import DemoDataset
+from torchrl_core.errors import InputError, UnknownKeyError
 
 __all__ = ["ChunkWindowBuffer"]
 
@@ -68,7 +69,7 @@ class ChunkWindowBuffer:
         >>> ChunkWindowBuffer([steps.exclude("action")], obs_keys=("agent_pos",))
         Traceback (most recent call last):
         ...
-        KeyError: "The datasets have no 'action': Stage III trains on robot demos (kind 'robot'), not on action-free ones."
+        torchrl_core.errors.UnknownKeyError: The datasets have no 'action': Stage III trains on robot demos (kind 'robot'), not on action-free ones.
     """
 
     def __init__(
@@ -83,24 +84,24 @@ class ChunkWindowBuffer:
         seed: int = 0,
     ) -> None:
         if not isinstance(n_obs_steps, int) or n_obs_steps < 1:
-            raise ValueError(f"n_obs_steps must be a positive integer, got {n_obs_steps!r}.")
+            raise InputError(f"n_obs_steps must be a positive integer, got {n_obs_steps!r}.")
         if not isinstance(horizon, int) or horizon < n_obs_steps:
-            raise ValueError(
+            raise InputError(
                 f"horizon must be an integer >= n_obs_steps ({n_obs_steps}), got {horizon!r}."
             )
         if not data:
-            raise ValueError("ChunkWindowBuffer needs at least one robot-demo dataset.")
+            raise InputError("ChunkWindowBuffer needs at least one robot-demo dataset.")
         tds = [d.data if isinstance(d, DemoDataset) else d for d in data]
         storage = torch.cat([td.to_tensordict() for td in tds])
         keys = set(storage.keys(True))
         if "action" not in keys:
-            raise KeyError(
+            raise UnknownKeyError(
                 "The datasets have no 'action': Stage III trains on robot demos "
                 "(kind 'robot'), not on action-free ones."
             )
         missing = [k for k in obs_keys if k not in keys]
         if missing:
-            raise KeyError(
+            raise UnknownKeyError(
                 f"Observation key(s) {missing} are not in the data (it has "
                 f"{sorted(map(str, storage.keys()))})."
             )

@@ -50,6 +50,12 @@ from torchrl_core._io import (
     sha256_file,
     verification_enabled,
 )
+from torchrl_core.errors import (
+    InputError,
+    InputFileNotFoundError,
+    InputTypeError,
+    OutputExistsError,
+)
 
 __all__ = [
     "DEMO_KINDS",
@@ -76,10 +82,10 @@ _REGENERATE = (
 )
 
 
-class DatasetFormatError(ValueError):
+class DatasetFormatError(InputError):
     """A path does not hold a torchrl_core demo dataset of a readable format version.
 
-    A :class:`ValueError`, raised by :func:`read_metadata` (hence by
+    A :class:`~torchrl_core.errors.InputError` (a :class:`ValueError`), raised by :func:`read_metadata` (hence by
     :class:`DemoDataset`) on a folder that is not a dataset, or of another format version.
 
     Examples:
@@ -171,12 +177,12 @@ def read_metadata(path: str | os.PathLike, *, verify: bool = True) -> dict[str, 
         >>> read_metadata(root / "missing")  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        FileNotFoundError: No demo dataset at ...missing: the path does not exist.
+        torchrl_core.errors.InputFileNotFoundError: No demo dataset at ...missing: the path does not exist.
         >>> shutil.rmtree(root)
     """
     path = _as_path(path)
     if not path.exists():
-        raise FileNotFoundError(
+        raise InputFileNotFoundError(
             f"No demo dataset at {path}: the path does not exist.{_interrupted_hint(path)}"
         )
     meta_file = path / _METADATA
@@ -305,11 +311,11 @@ def _seal(folder: Path) -> dict[str, dict[str, Any]]:
 def _as_path(path: Any) -> Path:
     """``path`` as a :class:`Path`, refusing what cannot name a folder (clear errors)."""
     if not isinstance(path, (str, os.PathLike)):
-        raise TypeError(
+        raise InputTypeError(
             f"a dataset path must be a str or os.PathLike, got {type(path).__name__} ({path!r})."
         )
     if "\0" in os.fspath(path):
-        raise ValueError(f"a dataset path cannot hold a NUL character, got {path!r}.")
+        raise InputError(f"a dataset path cannot hold a NUL character, got {path!r}.")
     return Path(path)
 
 
@@ -364,7 +370,7 @@ def write_demo_dataset(
         >>> write_demo_dataset(path, steps, meta)  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        FileExistsError: ... already exists; pass overwrite=True (CLI: --overwrite) to replace it.
+        torchrl_core.errors.OutputExistsError: ... already exists; pass overwrite=True (CLI: --overwrite) to replace it.
         >>> path == write_demo_dataset(path, steps, meta, overwrite=True)
         True
         >>> shutil.rmtree(root)
@@ -372,16 +378,16 @@ def write_demo_dataset(
     path = Path(path)
     if path.exists():
         if not overwrite:
-            raise FileExistsError(
+            raise OutputExistsError(
                 f"{path} already exists; pass overwrite=True (CLI: --overwrite) to replace it."
             )
         if not _is_demo_dataset(path):
-            raise FileExistsError(
+            raise OutputExistsError(
                 f"{path} exists and is not a torchrl_core demo dataset; refusing to replace it "
                 "even with overwrite. Choose another output path."
             )
     if episodes.batch_dims != 1:
-        raise ValueError(f"episodes must have one batch dimension, got {episodes.batch_size}.")
+        raise InputError(f"episodes must have one batch dimension, got {episodes.batch_size}.")
     path.parent.mkdir(parents=True, exist_ok=True)
     for pattern in (f".{path.name}.tmp-*", f".{path.name}.old-*"):
         remove_stale_temporaries(path.parent, pattern)  # left by killed writers, an hour ago
@@ -558,7 +564,7 @@ class DemoDataset(BaseDatasetExperienceReplay):
     def episode(self, index: int) -> TensorDictBase:
         """The steps of episode ``index`` (0-based, in the order they were generated)."""
         if isinstance(index, bool) or not isinstance(index, int):
-            raise TypeError(f"episode index must be an int, got {index!r}.")
+            raise InputTypeError(f"episode index must be an int, got {index!r}.")
         if not 0 <= index < self.num_episodes:
             raise IndexError(f"episode {index} out of range [0, {self.num_episodes}).")
         starts = self._entry("episode_starts")

@@ -17,6 +17,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from torchrl_core.errors import InputError
 from torchrl_core.tasks import resolve_task_name
 
 __all__ = ["DEMONSTRATORS", "DemonstratorConfig", "ScriptedDemonstrator"]
@@ -54,7 +55,7 @@ class DemonstratorConfig:
         >>> DemonstratorConfig("random")
         Traceback (most recent call last):
         ...
-        ValueError: Unknown demonstrator 'random'; accepted: expert, perturbed, stopped.
+        torchrl_core.errors.InputError: Unknown demonstrator 'random'; accepted: expert, perturbed, stopped.
     """
 
     kind: Literal["expert", "perturbed", "stopped"] = "expert"
@@ -65,15 +66,15 @@ class DemonstratorConfig:
 
     def __post_init__(self) -> None:
         if self.kind not in DEMONSTRATORS:
-            raise ValueError(
+            raise InputError(
                 f"Unknown demonstrator {self.kind!r}; accepted: {', '.join(DEMONSTRATORS)}."
             )
         lo, hi = self.speed_range
         if not 0 < lo <= hi:
-            raise ValueError(f"speed_range must satisfy 0 < low <= high, got {self.speed_range}.")
+            raise InputError(f"speed_range must satisfy 0 < low <= high, got {self.speed_range}.")
         lo, hi = self.stop_range
         if not 0 <= lo <= hi:
-            raise ValueError(f"stop_range must satisfy 0 <= low <= high, got {self.stop_range}.")
+            raise InputError(f"stop_range must satisfy 0 <= low <= high, got {self.stop_range}.")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

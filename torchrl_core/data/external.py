@@ -35,6 +35,14 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from torchrl_core.data.dataset import _episode_bounds, package_versions, write_demo_dataset
+from torchrl_core.errors import (
+    InputError,
+    InputFileNotFoundError,
+    InputTypeError,
+    MissingDependencyError,
+    OutputExistsError,
+    UnknownKeyError,
+)
 from torchrl_core.tasks import resolve_task_name, task_id
 
 __all__ = ["LEROBOT_VERSIONS", "load_lerobot_episodes", "write_action_free_dataset"]
@@ -81,13 +89,13 @@ def _as_tensor(value: Any, where: str) -> torch.Tensor:
         try:
             array = np.asarray(value)
         except ValueError as err:  # numpy refuses ragged nested lists
-            raise TypeError(
+            raise InputTypeError(
                 f"{where} is not an array of numbers: {err} (frames of different shapes?)"
             ) from err
         if array.dtype == object or not (
             np.issubdtype(array.dtype, np.number) or array.dtype == np.bool_
         ):
-            raise TypeError(
+            raise InputTypeError(
                 f"{where} is not an array of numbers (dtype {array.dtype}); convert it to a "
                 "numeric array first (ragged lists of frames give object arrays)."
             )
@@ -95,7 +103,7 @@ def _as_tensor(value: Any, where: str) -> torch.Tensor:
     if tensor.is_floating_point():
         tensor = tensor.float()
         if not bool(torch.isfinite(tensor).all()):
-            raise ValueError(f"{where} holds NaN or infinite values.")
+            raise InputError(f"{where} holds NaN or infinite values.")
     return tensor
 
 
@@ -110,7 +118,7 @@ def _observations(
 ) -> torch.Tensor:
     """The ``[T, ...]`` observations of ``key``; a TorchRL rollout gives its ``L + 1`` ones."""
     if key not in episode.keys():
-        raise KeyError(
+        raise UnknownKeyError(
             f"episode {index} has no observation {key!r}; its keys are {_keys_of(episode)}. "
             "Pass obs_keys= the keys every episode holds."
         )
@@ -119,13 +127,13 @@ def _observations(
     if nxt is not None and key in nxt.keys():  # TorchRL layout: root = t, "next" = t + 1
         final = _as_tensor(nxt[key], f"episode {index}, ('next', {key!r})")
         if final.shape != obs.shape:
-            raise ValueError(
+            raise InputError(
                 f"episode {index}: {key!r} has shape {tuple(obs.shape)} but ('next', {key!r}) "
                 f"has {tuple(final.shape)}; a TorchRL rollout has the same shape in both."
             )
         obs = torch.cat([obs, final[-1:]])
     if obs.ndim == 0:
-        raise ValueError(f"episode {index}: {key!r} is a scalar, not a [T, ...] array of frames.")
+        raise InputError(f"episode {index}: {key!r} is a scalar, not a [T, ...] array of frames.")
     return obs
 
 
@@ -137,7 +145,7 @@ def _success_flags(
         return None
     flags = _observations(episode, key, index)
     if flags.shape[0] != num or flags[0].numel() != 1:
-        raise ValueError(
+        raise InputError(
             f"episode {index}: {key!r} must hold one success flag per observation ([T] or "
             f"[T, 1] with T = {num}), got shape {tuple(flags.shape)}."
         )
@@ -266,9 +274,9 @@ def write_action_free_dataset(
     start = time.perf_counter()
     path = Path(path)
     if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} already exists; pass overwrite=True to replace it.")
+        raise OutputExistsError(f"{path} already exists; pass overwrite=True to replace it.")
     if kind not in _KINDS:
-        raise ValueError(
+        raise InputError(
             f"kind must be one of {_KINDS} (robot demos carry actions: use the generator), "
             f"got {kind!r}."
         )
@@ -277,37 +285,37 @@ def write_action_free_dataset(
         obs_keys = [obs_keys]
     obs_keys = list(dict.fromkeys(obs_keys))
     if not obs_keys:
-        raise ValueError("obs_keys is empty: name the observation key(s) to keep.")
+        raise InputError("obs_keys is empty: name the observation key(s) to keep.")
     reserved = sorted(set(obs_keys) & _RESERVED)
     if reserved:
-        raise ValueError(
+        raise InputError(
             f"obs_keys {reserved} are names the dataset format uses for its own entries; rename "
             "those observations (e.g. 'state')."
         )
     if isinstance(episodes, (Mapping, TensorDictBase)):
-        raise TypeError(
+        raise InputTypeError(
             "episodes must be a sequence of episodes (a list of dicts or TensorDicts), not one "
             "mapping; wrap a single episode in a list."
         )
     episodes = list(episodes)
     if not episodes:
-        raise ValueError("no episode to write: episodes is empty.")
+        raise InputError("no episode to write: episodes is empty.")
     try:
         source_json = json.loads(json.dumps(dict(source or {})))
     except TypeError as err:
-        raise ValueError(f"source must be JSON-serialisable: {err}") from err
+        raise InputError(f"source must be JSON-serialisable: {err}") from err
 
     rows, frame_shapes, cut = [], {}, 0
     for i, episode in enumerate(episodes):
         if not isinstance(episode, (Mapping, TensorDictBase)):
-            raise TypeError(
+            raise InputTypeError(
                 f"episode {i} is a {type(episode).__name__}; each episode must be a dict or "
                 "TensorDict of [T, ...] arrays."
             )
         obs = {key: _observations(episode, key, i) for key in obs_keys}
         lengths = {key: v.shape[0] for key, v in obs.items()}
         if len(set(lengths.values())) != 1:
-            raise ValueError(
+            raise InputError(
                 f"episode {i}: observation keys have different lengths {lengths}; every key "
                 "needs one frame per time step."
             )
@@ -316,7 +324,7 @@ def write_action_free_dataset(
             shape = tuple(value.shape[1:])
             expected = frame_shapes.setdefault(key, shape)
             if shape != expected:
-                raise ValueError(
+                raise InputError(
                     f"episode {i}: {key!r} frames have shape {shape}, but episode 0's have "
                     f"{expected}; every episode needs the same frame shape (resample or pad "
                     "them first, e.g. the same number of points per cloud)."
@@ -326,12 +334,12 @@ def write_action_free_dataset(
         if flags is not None:
             hits = torch.nonzero(flags).flatten()
             if success and not len(hits):
-                raise ValueError(
+                raise InputError(
                     f"episode {i} never succeeds ({success_key!r} is false throughout) but "
                     "kind='action_free'; write failed episodes with kind='failed'."
                 )
             if not success and len(hits):
-                raise ValueError(
+                raise InputError(
                     f"episode {i} succeeds at observation {int(hits[0])} but kind='failed'; "
                     "write successful episodes with kind='action_free'."
                 )
@@ -345,7 +353,7 @@ def write_action_free_dataset(
             latched = torch.zeros(num, dtype=torch.bool)
             latched[-1] = success
         if num < 2:
-            raise ValueError(
+            raise InputError(
                 f"episode {i} has {num} observation(s); an episode needs at least 2 (one "
                 "transition), and Stage I at least its terminal window (5 by default)."
             )
@@ -393,7 +401,7 @@ def _read_parquet(path: Path, columns: Sequence[str]) -> dict[str, np.ndarray]:
         import pyarrow.compute as pc
         import pyarrow.parquet as pq
     except ImportError as err:
-        raise ImportError(
+        raise MissingDependencyError(
             "reading LeRobot parquet tables needs pyarrow, which is not installed: "
             "`pip install pyarrow`, or pass read_table= a function (path, columns) -> "
             "{column: array}."
@@ -414,7 +422,7 @@ def _read_parquet(path: Path, columns: Sequence[str]) -> dict[str, np.ndarray]:
         ):
             lengths = pc.list_value_length(column).to_numpy(zero_copy_only=False)
             if len(lengths) and (lengths != lengths[0]).any():
-                raise ValueError(f"{path}: column {name!r} holds lists of different lengths.")
+                raise InputError(f"{path}: column {name!r} holds lists of different lengths.")
             shape.append(int(lengths[0]) if len(lengths) else 0)
             column = pc.list_flatten(column)
         out[name] = column.to_numpy(zero_copy_only=False).reshape(len(table), *shape)
@@ -426,7 +434,7 @@ def _lerobot_version(info: Mapping[str, Any], root: Path) -> str:
     major = re.match(r"v?(\d+)", version)
     major = f"v{major.group(1)}" if major else None
     if major not in LEROBOT_VERSIONS:
-        raise ValueError(
+        raise InputError(
             f"{root}: unknown LeRobot layout (codebase_version {version or None!r} in "
             f"meta/info.json); this reader knows versions {', '.join(LEROBOT_VERSIONS)}.x."
         )
@@ -521,24 +529,24 @@ def load_lerobot_episodes(
     root = Path(root)
     info_path = root / "meta" / "info.json"
     if not info_path.is_file():
-        raise FileNotFoundError(
+        raise InputFileNotFoundError(
             f"{root} is not a LeRobot dataset: it has no meta/info.json (the layout is "
             "meta/info.json + data/chunk-*/*.parquet)."
         )
     try:
         info = json.loads(info_path.read_text())
     except json.JSONDecodeError as err:
-        raise ValueError(f"{info_path} is not valid JSON: {err}") from err
+        raise InputError(f"{info_path} is not valid JSON: {err}") from err
     version = _lerobot_version(info, root)
     template = info.get("data_path") or _DEFAULT_DATA_PATH[version]
     files = _data_files(root, template)
     if not files:
-        raise FileNotFoundError(
+        raise InputFileNotFoundError(
             f"{root}: no data table matches meta/info.json's data_path {template!r}."
         )
     renames = dict(keys) if isinstance(keys, Mapping) else {k: k for k in keys}
     if not renames:
-        raise ValueError("keys is empty: name the column(s) to read, e.g. 'observation.state'.")
+        raise InputError("keys is empty: name the column(s) to read, e.g. 'observation.state'.")
     features = info.get("features", {})
     known = set(features) if isinstance(features, Mapping) else set()
     wanted = ["episode_index", "frame_index", *renames]
@@ -549,7 +557,7 @@ def load_lerobot_episodes(
     if known:
         missing = [c for c in wanted if c not in known and c != success_key]
         if missing:
-            raise KeyError(
+            raise UnknownKeyError(
                 f"{root}: column(s) {missing} are not in meta/info.json's features {sorted(known)}."
             )
     reader = read_table or _read_parquet
@@ -561,10 +569,12 @@ def load_lerobot_episodes(
             wanted.remove(success_key)
             columns.pop(success_key)
         elif absent:
-            raise KeyError(f"{file}: column(s) {absent} are missing (it has {sorted(table)}).")
+            raise UnknownKeyError(
+                f"{file}: column(s) {absent} are missing (it has {sorted(table)})."
+            )
         sizes = {c: len(table[c]) for c in wanted}
         if len(set(sizes.values())) != 1:
-            raise ValueError(f"{file}: columns of different lengths {sizes}.")
+            raise InputError(f"{file}: columns of different lengths {sizes}.")
         for c in wanted:
             columns[c].append(np.asarray(table[c]))
     data = {c: np.concatenate(v) for c, v in columns.items()}
@@ -580,7 +590,7 @@ def load_lerobot_episodes(
         chosen = [int(e) for e in episodes]
         absent = [e for e in chosen if e not in set(present)]
         if absent:
-            raise KeyError(
+            raise UnknownKeyError(
                 f"{root}: episode(s) {absent} are not in the dataset"
                 + (f" for task_index {task_index}" if task_index is not None else "")
                 + f" (it has {len(present)} episodes: {present[:10]}...)."
@@ -591,7 +601,7 @@ def load_lerobot_episodes(
         rows = rows[np.argsort(frame[rows], kind="stable")]
         frames = frame[rows]
         if not np.array_equal(frames, np.arange(len(rows))):
-            raise ValueError(
+            raise InputError(
                 f"{root}: episode {e} has frame_index values {frames[:8].tolist()}... instead of "
                 f"0 .. {len(rows) - 1} (duplicate or missing frames)."
             )

@@ -57,6 +57,7 @@ from torchrl_core.envs.metaworld import (
     make_metaworld_env,
 )
 from torchrl_core.envs.point_cloud import DEFAULT_CROP_BOX, FPS_BACKENDS, CropBox, check_crop_box
+from torchrl_core.errors import InputError, InputTypeError, OutputExistsError, RunError
 from torchrl_core.tasks import resolve_task_name, task_id
 
 __all__ = [
@@ -109,21 +110,21 @@ def check_generation_backend(backend: str | None, workers: int) -> str:
         >>> check_generation_backend("threads", 2)
         Traceback (most recent call last):
         ...
-        ValueError: unknown generation backend 'threads'; accepted values: ['serial', 'processes', 'ray'].
+        torchrl_core.errors.InputError: unknown generation backend 'threads'; accepted values: ['serial', 'processes', 'ray'].
         >>> check_generation_backend("serial", 2)
         Traceback (most recent call last):
         ...
-        ValueError: the serial generation backend runs in this process (workers=1), got workers=2; use backend='processes' or 'ray' for more workers.
+        torchrl_core.errors.InputError: the serial generation backend runs in this process (workers=1), got workers=2; use backend='processes' or 'ray' for more workers.
     """
     check_int(workers, "workers", minimum=1)
     if backend is None:
         return "serial" if workers == 1 else "processes"
     if backend not in GENERATION_BACKENDS:
-        raise ValueError(
+        raise InputError(
             f"unknown generation backend {backend!r}; accepted values: {list(GENERATION_BACKENDS)}."
         )
     if backend == "serial" and workers != 1:
-        raise ValueError(
+        raise InputError(
             f"the serial generation backend runs in this process (workers=1), got "
             f"workers={workers}; use backend='processes' or 'ray' for more workers."
         )
@@ -160,7 +161,7 @@ class ObservationConfig:
         >>> ObservationConfig(camera="top")  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        ValueError: Unknown camera 'top'; Meta-World has: topview, corner, ...
+        torchrl_core.errors.InputError: Unknown camera 'top'; Meta-World has: topview, corner, ...
     """
 
     obs: tuple[str, ...] = ("point_cloud", "agent_pos", "state")
@@ -178,15 +179,15 @@ class ObservationConfig:
         self.obs = _check_obs_modes(self.obs)
         self.crop_box = check_crop_box(self.crop_box)
         if not isinstance(self.num_points, int) or self.num_points <= 0:
-            raise ValueError(f"num_points must be a positive integer, got {self.num_points!r}.")
+            raise InputError(f"num_points must be a positive integer, got {self.num_points!r}.")
         if not isinstance(self.image_size, int) or self.image_size <= 0:
-            raise ValueError(f"image_size must be a positive integer, got {self.image_size!r}.")
+            raise InputError(f"image_size must be a positive integer, got {self.image_size!r}.")
         if self.camera not in METAWORLD_CAMERAS:
-            raise ValueError(
+            raise InputError(
                 f"Unknown camera {self.camera!r}; Meta-World has: {', '.join(METAWORLD_CAMERAS)}."
             )
         if self.fps_backend not in FPS_BACKENDS:
-            raise ValueError(
+            raise InputError(
                 f"Unknown FPS backend {self.fps_backend!r}; accepted: {', '.join(FPS_BACKENDS)}."
             )
 
@@ -221,7 +222,7 @@ class DemoSpec:
         >>> DemoSpec("reach", "expert", 4)
         Traceback (most recent call last):
         ...
-        ValueError: Unknown demo kind 'expert'; accepted: robot, action_free, failed.
+        torchrl_core.errors.InputError: Unknown demo kind 'expert'; accepted: robot, action_free, failed.
     """
 
     task: str
@@ -236,11 +237,11 @@ class DemoSpec:
     def __post_init__(self) -> None:
         self.task = resolve_task_name(self.task)
         if self.kind not in DEMO_KINDS:
-            raise ValueError(f"Unknown demo kind {self.kind!r}; accepted: {', '.join(DEMO_KINDS)}.")
+            raise InputError(f"Unknown demo kind {self.kind!r}; accepted: {', '.join(DEMO_KINDS)}.")
         if not isinstance(self.num_episodes, int) or self.num_episodes < 0:
-            raise ValueError(f"num_episodes must be an integer >= 0, got {self.num_episodes!r}.")
+            raise InputError(f"num_episodes must be an integer >= 0, got {self.num_episodes!r}.")
         if not 0 < self.max_episode_steps <= MAX_EPISODE_STEPS:
-            raise ValueError(
+            raise InputError(
                 f"max_episode_steps must be in [1, {MAX_EPISODE_STEPS}], got {self.max_episode_steps}."
             )
         if self.demonstrator is None:
@@ -385,7 +386,7 @@ def generate_demos(
         >>> generate_demos(spec, backend="threads")
         Traceback (most recent call last):
         ...
-        ValueError: unknown generation backend 'threads'; accepted values: ['serial', 'processes', 'ray'].
+        torchrl_core.errors.InputError: unknown generation backend 'threads'; accepted values: ['serial', 'processes', 'ray'].
     """
     backend = check_generation_backend(backend, workers)
     check_int(max_retries, "max_retries", minimum=0)
@@ -441,7 +442,7 @@ def generate_demos(
     finally:
         bar.close()
     if len(kept) < spec.num_episodes:
-        raise RuntimeError(
+        raise RunError(
             f"Only {len(kept)} of {spec.num_episodes} {spec.kind} episodes of {spec.task} "
             f"matched their kind in {spec.max_attempts} seeds; raise max_attempts or change "
             "the demonstrator."
@@ -524,7 +525,7 @@ def _generate_ray(
         )
 
     def give_up(seed: int, reason: str, err: BaseException) -> None:
-        raise RuntimeError(
+        raise RunError(
             f"{name}: the actor running seed {seed} died {max_retries + 1} time(s) "
             f"(max_retries={max_retries}); last: {reason}"
         ) from err
@@ -599,7 +600,7 @@ def generate_demo_dataset(
     path = Path(path)
     check_generation_backend(backend, workers)
     if path.exists() and not overwrite:
-        raise FileExistsError(
+        raise OutputExistsError(
             f"{path} already exists; pass overwrite=True (CLI: --overwrite) to replace it."
         )
     episodes, info = generate_demos(spec, workers=workers, backend=backend, progress=progress)
@@ -646,7 +647,7 @@ def _check_same_settings(spec: DemoSpec, path: Path) -> None:
     wanted = _settings(spec)
     differ = [k for k, v in wanted.items() if meta.get(k) != v]
     if differ:
-        raise FileExistsError(
+        raise OutputExistsError(
             f"{path} exists but was generated with other settings (differs in: "
             f"{', '.join(differ)}); pass overwrite=True (CLI: --overwrite) to regenerate it."
         )
@@ -691,7 +692,7 @@ class ActionFreeSource:
         >>> ActionFreeSource(-1)
         Traceback (most recent call last):
         ...
-        ValueError: ActionFreeSource.num_episodes must be an integer >= 0, got -1.
+        torchrl_core.errors.InputError: ActionFreeSource.num_episodes must be an integer >= 0, got -1.
     """
 
     num_episodes: int
@@ -700,7 +701,7 @@ class ActionFreeSource:
 
     def __post_init__(self) -> None:
         if not isinstance(self.num_episodes, int) or self.num_episodes < 0:
-            raise ValueError(
+            raise InputError(
                 f"ActionFreeSource.num_episodes must be an integer >= 0, got {self.num_episodes!r}."
             )
 
@@ -717,11 +718,11 @@ def _extra_source_specs(
     # every source must start below the failed demos' seeds
     most = (SEED_OFFSETS["failed"] - SEED_OFFSETS["action_free"]) // SOURCE_SEED_STRIDE - 1
     if len(sources) > most:
-        raise ValueError(f"at most {most} extra action-free sources, got {len(sources)}.")
+        raise InputError(f"at most {most} extra action-free sources, got {len(sources)}.")
     specs = {}
     for i, src in enumerate(sources, start=2):
         if not isinstance(src, ActionFreeSource):
-            raise TypeError(
+            raise InputTypeError(
                 f"extra_action_free must hold ActionFreeSource items, got {type(src).__name__}."
             )
         if src.num_episodes == 0:
@@ -737,7 +738,7 @@ def _extra_source_specs(
         )
     for spec in [main, *specs.values()] if specs else []:
         if spec is not None and spec.max_attempts > SOURCE_SEED_STRIDE:
-            raise ValueError(
+            raise InputError(
                 f"{spec.task}: {spec.num_episodes} action-free episodes may draw "
                 f"{spec.max_attempts} seeds, more than the {SOURCE_SEED_STRIDE} between two "
                 "sources; use fewer episodes per source."
@@ -849,7 +850,7 @@ def generate_task_datasets(
     clash = [str(paths[k]) for k in todo if paths[k].exists()]
     if clash and not overwrite:
         # Refuse before generating anything, rather than after minutes of work.
-        raise FileExistsError(
+        raise OutputExistsError(
             f"{', '.join(clash)} already exist(s); pass overwrite=True (CLI: --overwrite), or "
             "resume=True (CLI: --resume) to keep complete datasets generated with the same settings."
         )

@@ -33,6 +33,7 @@ from torchrl.envs.transforms import Transform
 
 from torchrl_core._validation import check_int, check_nested_key, check_tensor
 from torchrl_core.data.dataset import DemoDataset
+from torchrl_core.errors import InputError, InputTypeError, RunError, UnknownKeyError
 
 __all__ = [
     "DEFAULT_TERMINAL_WINDOW",
@@ -138,13 +139,13 @@ def build_outcome_frames(
             obs = _episode_observations(episode, obs_key)
             if num_points is not None:
                 if obs.ndim != 3:
-                    raise ValueError(
+                    raise InputError(
                         f"num_points applies to [T, N, 3] point clouds, not {obs_key!r}."
                     )
                 obs = obs[:, :num_points].clone()
             num = obs.shape[0]
             if window > num:
-                raise ValueError(
+                raise InputError(
                     f"window w={window} is longer than an episode of {num} observations "
                     f"(task_id {int(episode['task_id'][0])}); choose w <= {num}."
                 )
@@ -177,7 +178,7 @@ def build_outcome_frames(
             uid += 1
     shapes = {tuple(c.get(obs_key).shape[1:]) for c in chunks}
     if len(shapes) > 1:
-        raise ValueError(
+        raise InputError(
             f"the datasets' {obs_key!r} observations differ in shape: {sorted(shapes)}; "
             "Stage I needs one observation shape (same obs settings, same num_points)."
         )
@@ -190,42 +191,42 @@ _FRAME_KEYS = ("episode", "task_id", "episode_success")
 def _check_datasets(datasets: Any) -> list:
     """``datasets`` as a non-empty list of DemoDatasets / TensorDicts (clear errors otherwise)."""
     if isinstance(datasets, (DemoDataset, TensorDictBase)):
-        raise TypeError(
+        raise InputTypeError(
             f"datasets must be a sequence of DemoDataset or TensorDict, got one "
             f"{type(datasets).__name__}: wrap it in a list, [dataset]."
         )
     if isinstance(datasets, (str, bytes)) or not isinstance(datasets, Sequence):
-        raise TypeError(
+        raise InputTypeError(
             "datasets must be a sequence of DemoDataset or TensorDict, got "
             f"{type(datasets).__name__} ({datasets!r:.60})."
         )
     if not datasets:
-        raise ValueError("build_outcome_frames needs at least one dataset.")
+        raise InputError("build_outcome_frames needs at least one dataset.")
     return list(datasets)
 
 
 def _check_demo_data(ds: Any, index: int, obs_key: NestedKey) -> TensorDictBase:
     """The steps of dataset ``index``, checked for what :func:`build_outcome_frames` reads."""
     if not isinstance(ds, (DemoDataset, TensorDictBase)):
-        raise TypeError(
+        raise InputTypeError(
             f"datasets[{index}] must be a DemoDataset or a TensorDict, got {type(ds).__name__}."
         )
     data = ds.data if isinstance(ds, DemoDataset) else ds
     where = f"datasets[{index}]" + (f" ({ds.root})" if isinstance(ds, DemoDataset) else "")
     if obs_key not in data.keys(True):
-        raise KeyError(
+        raise UnknownKeyError(
             f"Observation key {obs_key!r} is not in the dataset "
             f"{getattr(ds, 'root', '')} (it has {sorted(map(str, data.keys()))}); pass obs_key=."
         )
     next_key = ("next", *((obs_key,) if isinstance(obs_key, str) else obs_key))
     missing = [k for k in (*_FRAME_KEYS, next_key) if k not in data.keys(True)]
     if missing:
-        raise KeyError(
+        raise UnknownKeyError(
             f"{where} lacks {missing}: Stage I reads {list(_FRAME_KEYS)} and {next_key!r} (the "
             "final observation of each episode), as written by torchrl_core.data."
         )
     if data.batch_dims != 1 or data.shape[0] == 0:
-        raise ValueError(
+        raise InputError(
             f"{where} must hold steps along one batch dimension [num_steps > 0], got batch size "
             f"{tuple(data.batch_size)}."
         )
@@ -234,7 +235,7 @@ def _check_demo_data(ds: Any, index: int, obs_key: NestedKey) -> TensorDictBase:
     for key in ("episode", "task_id"):
         value = data.get(key)
         if value.shape != data.shape or value.dtype == torch.bool or value.is_complex():
-            raise ValueError(
+            raise InputError(
                 f"{where}: {key!r} must be one integer per step, shape {tuple(data.shape)}, got "
                 f"shape {tuple(value.shape)} and dtype {value.dtype}."
             )
@@ -302,7 +303,7 @@ class TerminalContrastiveSampler(Sampler):
         >>> TerminalContrastiveSampler(frames, num_negatives=9)  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        ValueError: num_negatives M=9 is larger than the 8 negatives available to task_id 18 ...
+        torchrl_core.errors.InputError: num_negatives M=9 is larger than the 8 negatives available to task_id 18 ...
     """
 
     def __init__(
@@ -319,12 +320,12 @@ class TerminalContrastiveSampler(Sampler):
             or not isinstance(num_step_frames, int)
             or num_step_frames < 1
         ):
-            raise ValueError(
+            raise InputError(
                 f"num_step_frames must be a positive integer, got {num_step_frames!r}."
             )
         self.num_step_frames = num_step_frames
         if negative_mix is not None and not isinstance(negative_mix, Mapping):
-            raise TypeError(
+            raise InputTypeError(
                 "negative_mix must be a mapping {source: weight} over "
                 f"{NEGATIVE_SOURCES}, got {type(negative_mix).__name__}."
             )
@@ -334,7 +335,7 @@ class TerminalContrastiveSampler(Sampler):
         )
         unknown = set(mix) - set(NEGATIVE_SOURCES)
         if unknown:
-            raise ValueError(
+            raise InputError(
                 f"Unknown negative source(s) {sorted(unknown, key=repr)}; accepted: "
                 f"{NEGATIVE_SOURCES}."
             )
@@ -342,15 +343,15 @@ class TerminalContrastiveSampler(Sampler):
             isinstance(w, (int, float)) and not isinstance(w, bool) and math.isfinite(w)
             for w in mix.values()
         ):
-            raise TypeError(f"negative_mix weights must be finite numbers, got {mix}.")
+            raise InputTypeError(f"negative_mix weights must be finite numbers, got {mix}.")
         if any(w < 0 for w in mix.values()) or not any(w > 0 for w in mix.values()):
-            raise ValueError(f"negative_mix weights must be >= 0 with one > 0, got {mix}.")
+            raise InputError(f"negative_mix weights must be >= 0 with one > 0, got {mix}.")
         if (
             isinstance(num_negatives, bool)
             or not isinstance(num_negatives, int)
             or num_negatives < 1
         ):
-            raise ValueError(
+            raise InputError(
                 f"num_negatives (M) must be a positive integer, got {num_negatives!r}."
             )
         self.num_negatives = num_negatives
@@ -364,13 +365,13 @@ class TerminalContrastiveSampler(Sampler):
 
     def _index_frames(self, frames: TensorDictBase) -> None:
         if not isinstance(frames, TensorDictBase) or frames.batch_dims != 1:
-            raise TypeError(
+            raise InputTypeError(
                 "frames must be the [F] TensorDict of build_outcome_frames, got "
                 f"{type(frames).__name__} {tuple(getattr(frames, 'shape', ()))}."
             )
         missing = [k for k in ("category", "task_id", "episode_uid") if k not in frames.keys()]
         if missing:
-            raise KeyError(
+            raise UnknownKeyError(
                 f"frames lack {missing}: build them with build_outcome_frames (it has "
                 f"{sorted(map(str, frames.keys()))})."
             )
@@ -378,7 +379,7 @@ class TerminalContrastiveSampler(Sampler):
         terminal = category == _TERMINAL
         self.tasks = sorted(int(t) for t in task[terminal].unique())
         if not self.tasks:
-            raise ValueError(
+            raise InputError(
                 "No successful demo among the datasets: Stage I needs successful terminal "
                 "windows for its anchors and positives."
             )
@@ -395,7 +396,7 @@ class TerminalContrastiveSampler(Sampler):
                 len(p) for p, w in zip(pools, self.negative_mix.values(), strict=True) if w > 0
             )
             if available < self.num_negatives:
-                raise ValueError(
+                raise InputError(
                     f"num_negatives M={self.num_negatives} is larger than the {available} negatives "
                     f"available to task_id {t} with mix {self.negative_mix}; lower M or add demos "
                     "(failed demos, other tasks)."
@@ -435,7 +436,7 @@ class TerminalContrastiveSampler(Sampler):
     def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
         check_int(batch_size, "batch_size", minimum=1, owner=type(self).__name__)
         if len(storage) != self._num_frames:
-            raise RuntimeError(
+            raise RunError(
                 f"The storage holds {len(storage)} frames but the sampler indexed {self._num_frames}: "
                 "build both from the same build_outcome_frames output."
             )

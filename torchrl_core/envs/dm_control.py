@@ -7,6 +7,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import torchrl_core.envs._gl  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+from torchrl_core.errors import InputError, MissingDependencyError
 
 import numpy as np  # isort: skip
 import torch
@@ -68,7 +69,7 @@ class _DMControlEnv(DMControlEnv):
                 else isinstance(camera_id, (int, np.integer)) and -1 <= camera_id < model.ncam
             )
             if not valid:
-                raise ValueError(
+                raise InputError(
                     f"Unknown camera {camera_id!r} for {env_name}-{task_name}; accepted: an id in "
                     f"[-1, {model.ncam - 1}] (-1 is the free camera) or a name out of {names}."
                 )
@@ -135,32 +136,32 @@ def make_dmcontrol_env(
         >>> env.close()
     """
     if importlib.util.find_spec("dm_control") is None:
-        raise ImportError(
+        raise MissingDependencyError(
             "make_dmcontrol_env needs dm_control: pip install 'torchrl-core[dmc]' (or dm-control)."
         )
     available = _available()
     if domain not in available:
-        raise ValueError(
+        raise InputError(
             f"Unknown dm_control domain {domain!r}; accepted: {', '.join(sorted(available))}."
         )
     if task not in available[domain]:
-        raise ValueError(
+        raise InputError(
             f"Unknown task {task!r} for dm_control domain {domain!r}; accepted: "
             f"{', '.join(available[domain])}."
         )
     modes = (obs,) if isinstance(obs, str) else tuple(dict.fromkeys(obs))
     if not modes:
-        raise ValueError(f"obs must name at least one observation mode out of {DMC_OBS_MODES}.")
+        raise InputError(f"obs must name at least one observation mode out of {DMC_OBS_MODES}.")
     unknown = [m for m in modes if m not in DMC_OBS_MODES]
     if unknown:
-        raise ValueError(
+        raise InputError(
             f"Unknown observation mode(s) {unknown}; accepted: {', '.join(DMC_OBS_MODES)}."
         )
     from_pixels = "pixels" in modes
     if from_pixels and (not isinstance(image_size, int) or image_size <= 0):
-        raise ValueError(f"image_size must be a positive integer, got {image_size!r}.")
+        raise InputError(f"image_size must be a positive integer, got {image_size!r}.")
     if not isinstance(frame_skip, int) or frame_skip <= 0:
-        raise ValueError(f"frame_skip must be a positive integer, got {frame_skip!r}.")
+        raise InputError(f"frame_skip must be a positive integer, got {frame_skip!r}.")
 
     kwargs: dict[str, Any] = {}
     if from_pixels:

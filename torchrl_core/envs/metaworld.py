@@ -27,6 +27,7 @@ from torchrl_core.envs.point_cloud import (
     DepthCamera,
     check_crop_box,
 )
+from torchrl_core.errors import InputError
 from torchrl_core.tasks import resolve_task_name, task_id
 
 __all__ = [
@@ -62,10 +63,10 @@ _GOAL_SLICE = slice(36, 39)
 def _check_obs_modes(obs: str | Sequence[str]) -> tuple[str, ...]:
     modes = (obs,) if isinstance(obs, str) else tuple(obs)
     if not modes:
-        raise ValueError(f"obs must name at least one observation mode out of {OBS_MODES}.")
+        raise InputError(f"obs must name at least one observation mode out of {OBS_MODES}.")
     unknown = [m for m in modes if m not in OBS_MODES]
     if unknown:
-        raise ValueError(
+        raise InputError(
             f"Unknown observation mode(s) {unknown}; accepted: {', '.join(OBS_MODES)}."
         )
     return tuple(dict.fromkeys(modes))
@@ -123,14 +124,14 @@ class MetaWorldGymEnv(gymnasium.Env):
         self.task = resolve_task_name(task)
         self.obs_modes = _check_obs_modes(obs)
         if not isinstance(num_points, int) or num_points <= 0:
-            raise ValueError(f"num_points must be a positive integer, got {num_points!r}.")
+            raise InputError(f"num_points must be a positive integer, got {num_points!r}.")
         if not isinstance(max_episode_steps, int) or not 0 < max_episode_steps <= MAX_EPISODE_STEPS:
-            raise ValueError(
+            raise InputError(
                 f"max_episode_steps must be an integer in [1, {MAX_EPISODE_STEPS}] (Meta-World's "
                 f"horizon), got {max_episode_steps!r}."
             )
         if fps_backend not in FPS_BACKENDS:
-            raise ValueError(
+            raise InputError(
                 f"Unknown FPS backend {fps_backend!r}; accepted: {', '.join(FPS_BACKENDS)}."
             )
         self.num_points = num_points
@@ -154,9 +155,9 @@ class MetaWorldGymEnv(gymnasium.Env):
             # process that renders: a ParallelEnv worker must not inherit the parent's context.
             names = DepthCamera.camera_names(self._mw.model)
             if camera not in names:
-                raise ValueError(f"Unknown camera {camera!r}; Meta-World has: {', '.join(names)}.")
+                raise InputError(f"Unknown camera {camera!r}; Meta-World has: {', '.join(names)}.")
             if not isinstance(image_size, int) or image_size <= 0:
-                raise ValueError(f"image_size must be a positive integer, got {image_size!r}.")
+                raise InputError(f"image_size must be a positive integer, got {image_size!r}.")
             crop_box = check_crop_box(crop_box)
         self.camera = camera
         self.image_size = image_size

@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from typing import Literal
 
 from torchrl_core.envs._gl import ensure_offscreen_gl  # (sets MUJOCO_GL before mujoco is imported)
+from torchrl_core.errors import InputError, RunError
 
 import mujoco  # isort: skip
 import numpy as np
@@ -141,7 +142,7 @@ def check_crop_box(
     """
     if isinstance(crop_box, str):
         if crop_box not in CROP_BOXES:
-            raise ValueError(
+            raise InputError(
                 f"unknown crop box {crop_box!r}; accepted names: {', '.join(CROP_BOXES)}, or "
                 "((x0, x1), (y0, y1), (z0, z1))."
             )
@@ -151,7 +152,7 @@ def check_crop_box(
     except (TypeError, ValueError):
         box = None
     if box is None or box.shape != (3, 2) or not np.all(box[:, 0] < box[:, 1]):
-        raise ValueError(
+        raise InputError(
             f"crop_box must be ((x0, x1), (y0, y1), (z0, z1)) with each low < high, got {crop_box!r}."
         )
     return tuple((float(lo), float(hi)) for lo, hi in box)
@@ -233,7 +234,7 @@ def _fps_fpsample(points: np.ndarray, n: int) -> np.ndarray:
 
 def _resolve_fps_backend(backend: str) -> str:
     if backend not in FPS_BACKENDS:
-        raise ValueError(f"Unknown FPS backend {backend!r}; accepted: {', '.join(FPS_BACKENDS)}.")
+        raise InputError(f"Unknown FPS backend {backend!r}; accepted: {', '.join(FPS_BACKENDS)}.")
     if backend == "auto":
         try:
             import fpsample  # noqa: F401
@@ -272,10 +273,10 @@ def farthest_point_sample(
         (64,)
     """
     if num_points <= 0:
-        raise ValueError(f"num_points must be a positive integer, got {num_points}.")
+        raise InputError(f"num_points must be a positive integer, got {num_points}.")
     n_in = points.shape[0]
     if n_in == 0:
-        raise ValueError("Cannot sample from an empty point cloud (nothing inside the crop box?).")
+        raise InputError("Cannot sample from an empty point cloud (nothing inside the crop box?).")
     if n_in <= num_points:
         return np.resize(np.arange(n_in, dtype=np.int64), num_points)
     fn = {"fpsample": _fps_fpsample, "numpy": _fps_numpy, "torch": _fps_torch}
@@ -310,7 +311,7 @@ def _make_renderer(
     try:
         return mujoco.Renderer(model, image_size, image_size)
     except Exception as err:
-        raise RuntimeError(
+        raise RunError(
             "MuJoCo could not create an OpenGL context for offscreen rendering (MUJOCO_GL="
             f"{os.environ.get('MUJOCO_GL')!r} when mujoco was imported). On a machine without a "
             "display, install OSMesa (Debian: apt-get install libosmesa6) and export "
@@ -369,9 +370,9 @@ class DepthCamera:
     ) -> None:
         names = self.camera_names(model)
         if camera not in names:
-            raise ValueError(f"Unknown camera {camera!r}; this model has: {', '.join(names)}.")
+            raise InputError(f"Unknown camera {camera!r}; this model has: {', '.join(names)}.")
         if not isinstance(image_size, int) or image_size <= 0:
-            raise ValueError(f"image_size must be a positive integer, got {image_size!r}.")
+            raise InputError(f"image_size must be a positive integer, got {image_size!r}.")
         self.model = model
         self.camera = camera
         self.image_size = image_size
@@ -475,13 +476,13 @@ class DepthCamera:
         """``[num_points, 3]`` float32 world-frame cloud: crop, then farthest point sampling."""
         pts = self.points(data, remove_robot=remove_robot)
         if pts.shape[0] == 0:
-            raise ValueError(
+            raise InputError(
                 f"no point of camera {self.camera!r} lies inside the crop box {self.crop_box} "
                 f"(remove_robot={remove_robot}): the cloud would be empty. Widen crop_box (x, y, "
                 "z bounds in metres, world frame) or choose another camera."
             )
         if not np.isfinite(pts).all():
-            raise ValueError(
+            raise InputError(
                 f"camera {self.camera!r} produced {int((~np.isfinite(pts)).any(-1).sum())} "
                 "non-finite points (NaN/inf depth): the OpenGL depth buffer is broken."
             )

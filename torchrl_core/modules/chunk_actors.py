@@ -19,6 +19,7 @@ from torch import nn
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from torchrl_core._chunk import check_condition
+from torchrl_core.errors import InputError, UnknownKeyError
 from torchrl_core.objectives.diffusion_schedule import DiffusionScheduleConfig
 
 __all__ = ["DiffusionChunkActor", "MeanFlowChunkActor"]
@@ -46,11 +47,11 @@ class _ChunkActor(TensorDictModuleBase):
         enable_grad: bool = False,
     ) -> None:
         if int(horizon) < 1 or int(action_dim) < 1:
-            raise ValueError(f"horizon and action_dim must be >= 1, got {horizon}, {action_dim}.")
+            raise InputError(f"horizon and action_dim must be >= 1, got {horizon}, {action_dim}.")
         in_keys = ["condition"] if in_keys is None else list(in_keys)
         out_keys = ["action_chunk"] if out_keys is None else list(out_keys)
         if len(in_keys) != 1 or len(out_keys) != 1:
-            raise ValueError(
+            raise InputError(
                 f"{type(self).__name__} reads one condition key and writes one chunk key, got "
                 f"in_keys={in_keys}, out_keys={out_keys}."
             )
@@ -67,7 +68,7 @@ class _ChunkActor(TensorDictModuleBase):
         key = self.in_keys[0]
         cond = tensordict.get(key, default=None)
         if cond is None:
-            raise KeyError(
+            raise UnknownKeyError(
                 f"{type(self).__name__}: the input tensordict has no condition entry {key!r}. "
                 f"Compose it upstream (e.g. cat[obs feature; z_t; z_goal]) or build the actor with "
                 f"in_keys=[<key>]."
@@ -84,7 +85,7 @@ class _ChunkActor(TensorDictModuleBase):
 
     def _check_out(self, out: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         if out.shape != x.shape:
-            raise ValueError(
+            raise InputError(
                 f"{type(self).__name__}: the net returned shape {tuple(out.shape)}, expected "
                 f"{tuple(x.shape)}."
             )
@@ -253,7 +254,7 @@ class MeanFlowChunkActor(_ChunkActor):
         enable_grad: bool = False,
     ) -> None:
         if int(num_steps) < 1:
-            raise ValueError(f"num_steps must be >= 1, got {num_steps}.")
+            raise InputError(f"num_steps must be >= 1, got {num_steps}.")
         super().__init__(
             net,
             horizon,

@@ -13,6 +13,7 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from torchrl_core.errors import UnknownKeyError
 from torchrl_core.modules.goal_conditioning import GoalConditioning
 from torchrl_core.modules.normalization import ObsActionNormalizer
 from torchrl_core.modules.policy_encoder import ChunkObservationEncoder
@@ -96,7 +97,7 @@ class GoalConditionedChunkPolicy(TensorDictModuleBase):
     def _required(self, tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
         value = tensordict.get(key, None)
         if value is None:
-            raise KeyError(
+            raise UnknownKeyError(
                 f"GoalConditionedChunkPolicy (goal variant {self.goal.variant!r}) needs {key!r}; "
                 f"the tensordict has {sorted(map(str, tensordict.keys(True, True)))}. z_t comes "
                 "from OutcomeEmbeddingTransform, z_goal from GoalPrototypeTransform, task_id from "

@@ -12,6 +12,8 @@ import torch
 from torch import nn
 from torch.optim.swa_utils import AveragedModel
 
+from torchrl_core.errors import InputError
+
 __all__ = ["ema_decay", "make_ema"]
 
 
@@ -64,7 +66,7 @@ def make_ema(
         0.595
     """
     if not power > 0 or not inv_gamma > 0 or not 0.0 <= min_decay <= max_decay < 1.0:
-        raise ValueError(
+        raise InputError(
             "EMA needs power > 0, inv_gamma > 0 and 0 <= min_decay <= max_decay < 1, got "
             f"power={power}, inv_gamma={inv_gamma}, min_decay={min_decay}, max_decay={max_decay}."
         )

@@ -13,13 +13,15 @@ import torch
 from torch import nn
 from torchrl.modules import MLP
 
+from torchrl_core.errors import InputError
+
 __all__ = ["PointNetEncoder", "StateEncoder"]
 
 
 def _check_widths(name: str, widths: Sequence[int]) -> tuple[int, ...]:
     widths = tuple(int(w) for w in widths)
     if not widths or any(w <= 0 for w in widths):
-        raise ValueError(f"{name} must be a non-empty sequence of positive ints, got {widths}.")
+        raise InputError(f"{name} must be a non-empty sequence of positive ints, got {widths}.")
     return widths
 
 
@@ -63,7 +65,7 @@ class PointNetEncoder(nn.Module):
         super().__init__()
         hidden_dims = _check_widths("hidden_dims", hidden_dims)
         if in_channels <= 0 or out_dim <= 0:
-            raise ValueError(
+            raise InputError(
                 f"in_channels and out_dim must be positive, got {in_channels}, {out_dim}."
             )
         self.in_channels = int(in_channels)
@@ -81,7 +83,7 @@ class PointNetEncoder(nn.Module):
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """Encodes ``points`` of shape ``[..., N, C]`` into features of shape ``[..., out_dim]``."""
         if points.dim() < 2 or points.shape[-1] != self.in_channels or points.shape[-2] == 0:
-            raise ValueError(
+            raise InputError(
                 f"expected points of shape [..., N, {self.in_channels}] with N > 0, "
                 f"got {tuple(points.shape)}."
             )
@@ -119,7 +121,7 @@ class StateEncoder(nn.Module):
         super().__init__()
         hidden_dims = _check_widths("hidden_dims", hidden_dims)
         if in_dim <= 0 or out_dim <= 0:
-            raise ValueError(f"in_dim and out_dim must be positive, got {in_dim}, {out_dim}.")
+            raise InputError(f"in_dim and out_dim must be positive, got {in_dim}, {out_dim}.")
         self.in_dim = int(in_dim)
         self.out_dim = int(out_dim)
         self.mlp = MLP(
@@ -134,7 +136,7 @@ class StateEncoder(nn.Module):
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         """Encodes ``state`` of shape ``[..., in_dim]`` into features of shape ``[..., out_dim]``."""
         if state.dim() < 1 or state.shape[-1] != self.in_dim:
-            raise ValueError(
+            raise InputError(
                 f"expected state of shape [..., {self.in_dim}], got {tuple(state.shape)}."
             )
         return self.mlp(state)

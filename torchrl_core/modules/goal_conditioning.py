@@ -7,6 +7,8 @@ from typing import Literal, get_args
 import torch
 from torch import nn
 
+from torchrl_core.errors import InputError
+
 __all__ = ["GOAL_VARIANTS", "GoalConditioning", "GoalVariant"]
 
 GoalVariant = Literal["core", "none", "no_z_t", "no_z_goal", "gated_delta"]
@@ -84,15 +86,15 @@ class GoalConditioning(nn.Module):
     ) -> None:
         super().__init__()
         if variant not in GOAL_VARIANTS:
-            raise ValueError(f"unknown goal variant {variant!r}; expected one of {GOAL_VARIANTS}.")
+            raise InputError(f"unknown goal variant {variant!r}; expected one of {GOAL_VARIANTS}.")
         z_goal_dim = goal_dim if z_goal_dim is None else z_goal_dim
         if obs_dim <= 0 or goal_dim <= 0 or z_goal_dim <= 0 or num_tasks < 0:
-            raise ValueError(
+            raise InputError(
                 f"obs_dim, goal_dim and z_goal_dim must be positive and num_tasks >= 0, got "
                 f"{obs_dim}, {goal_dim}, {z_goal_dim}, {num_tasks}."
             )
         if variant == "gated_delta" and z_goal_dim != goal_dim:
-            raise ValueError(
+            raise InputError(
                 f"variant 'gated_delta' subtracts z_t from z_goal: z_goal_dim ({z_goal_dim}) must "
                 f"equal goal_dim ({goal_dim})."
             )
@@ -118,12 +120,12 @@ class GoalConditioning(nn.Module):
     def _check(self, name: str, x: torch.Tensor | None, dim: int, batch: int) -> torch.Tensor:
         if x is None:
             needed = [k for k, v in self.needs.items() if v]
-            raise ValueError(
+            raise InputError(
                 f"GoalConditioning(variant={self.variant!r}) needs {' and '.join(needed)}, "
                 f"but {name} is None."
             )
         if x.dim() != 2 or x.shape != (batch, dim):
-            raise ValueError(
+            raise InputError(
                 f"GoalConditioning(variant={self.variant!r}): {name} must have shape "
                 f"[{batch}, {dim}], got {tuple(x.shape)}."
             )
@@ -139,7 +141,7 @@ class GoalConditioning(nn.Module):
         """Returns the condition ``[B, out_dim]`` from ``obs_feature [B, obs_dim]`` and, as the
         variant needs, ``z_t [B, goal_dim]``, ``z_goal [B, z_goal_dim]`` and ``task_id [B]``."""
         if obs_feature.dim() != 2 or obs_feature.shape[-1] != self.obs_dim:
-            raise ValueError(
+            raise InputError(
                 f"GoalConditioning(variant={self.variant!r}): obs_feature must have shape "
                 f"[B, {self.obs_dim}], got {tuple(obs_feature.shape)}."
             )
@@ -157,18 +159,18 @@ class GoalConditioning(nn.Module):
 
     def _one_hot(self, task_id: torch.Tensor | None, batch: int) -> torch.Tensor:
         if task_id is None:
-            raise ValueError(
+            raise InputError(
                 f"GoalConditioning(num_tasks={self.num_tasks}) appends the task one-hot, but "
                 "task_id is None."
             )
         if task_id.numel() != batch or task_id.is_floating_point():
-            raise ValueError(
+            raise InputError(
                 f"GoalConditioning: task_id must hold one integer per row ({batch}), got dtype "
                 f"{task_id.dtype} and shape {tuple(task_id.shape)}."
             )
         ids = task_id.reshape(batch).long()
         if ids.min() < 0 or ids.max() >= self.num_tasks:
-            raise ValueError(
+            raise InputError(
                 f"GoalConditioning: task ids must lie in [0, {self.num_tasks}), got "
                 f"{ids.min().item()}..{ids.max().item()}."
             )

@@ -9,6 +9,8 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
+from torchrl_core.errors import InputError, RunError, UnknownKeyError
+
 __all__ = ["ObsActionNormalizer", "RangeNormalizer"]
 
 
@@ -48,7 +50,7 @@ class RangeNormalizer(nn.Module):
     def __init__(self, dim: int | None = None, *, range_eps: float = 1e-4) -> None:
         super().__init__()
         if dim is not None and dim <= 0:
-            raise ValueError(f"dim must be positive or None, got {dim}.")
+            raise InputError(f"dim must be positive or None, got {dim}.")
         self.range_eps = float(range_eps)
         size = 0 if dim is None else int(dim)
         self.register_buffer("offset", torch.zeros(size))
@@ -71,15 +73,15 @@ class RangeNormalizer(nn.Module):
         of a dimension left unscaled.
         """
         if x.dim() < 1 or x.shape[-1] == 0 or x.numel() == 0:
-            raise ValueError(f"cannot fit a RangeNormalizer on {name}, shape {tuple(x.shape)}.")
+            raise InputError(f"cannot fit a RangeNormalizer on {name}, shape {tuple(x.shape)}.")
         if self.dim is not None and x.shape[-1] != self.dim:
-            raise ValueError(
+            raise InputError(
                 f"expected {name} with {self.dim} dims per vector, got shape {tuple(x.shape)}."
             )
         flat = x.detach().reshape(-1, x.shape[-1]).to(torch.float64)
         if not torch.isfinite(flat).all():
             bad = int((~torch.isfinite(flat)).any(-1).sum())
-            raise ValueError(
+            raise InputError(
                 f"cannot fit a RangeNormalizer on {name} (shape {tuple(x.shape)}): {bad} of its "
                 "vectors hold NaN or inf values."
             )
@@ -87,7 +89,7 @@ class RangeNormalizer(nn.Module):
         span = high - low
         constant = span < self.range_eps
         if require_range and bool(constant.any()):
-            raise ValueError(
+            raise InputError(
                 f"{name} (shape {tuple(x.shape)}) has dimensions of zero range: "
                 f"{constant.nonzero().flatten().tolist()} (0 = x, 1 = y, 2 = z for a point "
                 f"cloud), each within {self.range_eps} of a constant. Check the crop box and "
@@ -103,9 +105,9 @@ class RangeNormalizer(nn.Module):
 
     def _check(self, x: torch.Tensor) -> None:
         if not bool(self.fitted):
-            raise RuntimeError("RangeNormalizer is not fitted: call fit(x) or load a state_dict.")
+            raise RunError("RangeNormalizer is not fitted: call fit(x) or load a state_dict.")
         if x.dim() < 1 or x.shape[-1] != self.offset.numel():
-            raise ValueError(
+            raise InputError(
                 f"expected a tensor of shape [..., {self.offset.numel()}], got {tuple(x.shape)}."
             )
 
@@ -142,7 +144,7 @@ class RangeNormalizer(nn.Module):
 def _module_name(key: str | tuple[str, ...]) -> str:
     name = key if isinstance(key, str) else "/".join(key)
     if not name or "." in name:
-        raise ValueError(f"normaliser keys must be non-empty and contain no '.', got {key!r}.")
+        raise InputError(f"normaliser keys must be non-empty and contain no '.', got {key!r}.")
     return name
 
 
@@ -211,7 +213,9 @@ class ObsActionNormalizer(nn.Module):
     def __getitem__(self, key: str | tuple[str, ...]) -> RangeNormalizer:
         name = _module_name(key)
         if name not in self.normalizers:
-            raise KeyError(f"no normaliser fitted for {key!r}; fitted keys: {self.fitted_keys}.")
+            raise UnknownKeyError(
+                f"no normaliser fitted for {key!r}; fitted keys: {self.fitted_keys}."
+            )
         return self.normalizers[name]
 
     def normalize(self, tensordict: TensorDictBase) -> TensorDictBase:

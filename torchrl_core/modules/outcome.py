@@ -26,6 +26,7 @@ from torchrl.modules import MLP
 
 from torchrl_core._io import atomic_torch_save, verify_torch_file
 from torchrl_core._validation import check_int
+from torchrl_core.errors import InputError, InputFileNotFoundError, InputTypeError, RunError
 from torchrl_core.modules.encoders import PointNetEncoder, StateEncoder
 from torchrl_core.modules.normalization import RangeNormalizer
 
@@ -93,11 +94,11 @@ class OutcomeEncoder(nn.Module):
         if feature_dim is None:
             feature_dim = getattr(backbone, "out_dim", None)
             if feature_dim is None:
-                raise ValueError(
+                raise InputError(
                     "feature_dim was not given and the backbone has no `out_dim` attribute."
                 )
         if embed_dim <= 0 or feature_dim <= 0:
-            raise ValueError(
+            raise InputError(
                 f"embed_dim and feature_dim must be positive, got {embed_dim}, {feature_dim}."
             )
         self.backbone = backbone
@@ -111,7 +112,7 @@ class OutcomeEncoder(nn.Module):
         """Returns the unit-norm outcome embedding ``z`` of shape ``[..., embed_dim]``."""
         if self.num_points is not None:
             if obs.dim() < 2 or obs.shape[-2] < self.num_points:
-                raise ValueError(
+                raise InputError(
                     f"this outcome encoder reads {self.num_points}-point clouds; got shape "
                     f"{tuple(obs.shape)}. Give it clouds of at least {self.num_points} points."
                 )
@@ -135,7 +136,7 @@ class OutcomeEncoder(nn.Module):
             True
         """
         if self.input_normalizer is None:
-            raise RuntimeError("this encoder has no input normaliser (normalize_input=False).")
+            raise RunError("this encoder has no input normaliser (normalize_input=False).")
         self.input_normalizer.fit(obs, require_range=True, name=name)
 
     def as_tensordict_module(
@@ -185,7 +186,7 @@ class OutcomeHeads(nn.Module):
     def __init__(self, embed_dim: int = 64, hidden: int = 64) -> None:
         super().__init__()
         if embed_dim <= 0 or hidden <= 0:
-            raise ValueError(f"embed_dim and hidden must be positive, got {embed_dim}, {hidden}.")
+            raise InputError(f"embed_dim and hidden must be positive, got {embed_dim}, {hidden}.")
         self.embed_dim = int(embed_dim)
         self.ttg_head = self._head(self.embed_dim, int(hidden))
         self.terminal_head = self._head(self.embed_dim, int(hidden))
@@ -258,10 +259,10 @@ class OutcomeEncoderConfig:
 
     def __post_init__(self) -> None:
         if self.backbone not in BACKBONES:
-            raise ValueError(f"unknown backbone {self.backbone!r}; accepted values: {BACKBONES}.")
+            raise InputError(f"unknown backbone {self.backbone!r}; accepted values: {BACKBONES}.")
         hidden_dims = tuple(self.hidden_dims)
         if not hidden_dims:
-            raise ValueError("hidden_dims must not be empty.")
+            raise InputError("hidden_dims must not be empty.")
         for i, width in enumerate(hidden_dims):
             _positive(f"hidden_dims[{i}]", width)
         object.__setattr__(self, "hidden_dims", hidden_dims)
@@ -269,7 +270,7 @@ class OutcomeEncoderConfig:
             _positive(name, getattr(self, name))
         if self.in_dim is None:
             if self.backbone == "state":
-                raise ValueError(
+                raise InputError(
                     "the 'state' backbone needs in_dim (the length of the state vector), "
                     "e.g. encoder_preset('state', in_dim=21)."
                 )
@@ -278,7 +279,7 @@ class OutcomeEncoderConfig:
         if self.num_points is not None:
             _positive("num_points", self.num_points)
             if self.backbone != "pointnet":
-                raise ValueError("num_points is a setting of the 'pointnet' backbone.")
+                raise InputError("num_points is a setting of the 'pointnet' backbone.")
 
     def build_backbone(self) -> nn.Module:
         """A fresh backbone of this config (random weights)."""
@@ -312,7 +313,7 @@ class OutcomeEncoderConfig:
         fields = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - fields)
         if unknown:
-            raise ValueError(
+            raise InputError(
                 f"unknown OutcomeEncoderConfig fields {unknown}; accepted: {sorted(fields)}."
             )
         return cls(**data)
@@ -369,7 +370,7 @@ def encoder_preset(name: str, **overrides: Any) -> OutcomeEncoderConfig:
         'state'
     """
     if name not in ENCODER_PRESETS:
-        raise ValueError(f"unknown encoder preset {name!r}; available: {sorted(ENCODER_PRESETS)}.")
+        raise InputError(f"unknown encoder preset {name!r}; available: {sorted(ENCODER_PRESETS)}.")
     return OutcomeEncoderConfig.from_dict({**ENCODER_PRESETS[name], **overrides})
 
 
@@ -412,7 +413,7 @@ def _check_plain(value: Any, where: str = "extra") -> None:
         for i, item in enumerate(value):
             _check_plain(item, f"{where}[{i}]")
     elif not isinstance(value, _PLAIN_TYPES):
-        raise TypeError(
+        raise InputTypeError(
             f"{where} is a {type(value).__name__}; checkpoints hold only str, int, float, bool, "
             "None, tensors, and lists / tuples / dicts of those."
         )
@@ -424,7 +425,7 @@ def _check_matches(encoder: OutcomeEncoder, config: OutcomeEncoderConfig) -> Non
     actual = encoder.state_dict()
     shapes = {k: tuple(v.shape) for k, v in actual.items()}
     if shapes != {k: tuple(v.shape) for k, v in reference.items()}:
-        raise ValueError(
+        raise InputError(
             "the encoder's parameters do not match those that config.build_encoder() makes; "
             "save the config the encoder was built from."
         )
@@ -486,23 +487,23 @@ _RETRAIN = "Delete it and train it again (`torchrl-core train-encoder`)."
 
 def _read_checkpoint(path: Path, map_location: Any) -> dict[str, Any]:
     if not path.is_file():
-        raise FileNotFoundError(f"no outcome-encoder checkpoint at {str(path)!r}.")
+        raise InputFileNotFoundError(f"no outcome-encoder checkpoint at {str(path)!r}.")
     verify_torch_file(path, what="outcome-encoder checkpoint", fix=_RETRAIN)  # before unpickling
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # garbage raises UnpicklingError, KeyError, EOFError, RuntimeError...
-        raise ValueError(
+        raise InputError(
             f"{str(path)!r} is not a readable torch checkpoint (map_location={map_location!r}): {err}"
         ) from err
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
-        raise ValueError(
+        raise InputError(
             f"{str(path)!r} is not an outcome-encoder checkpoint (format {found!r}, "
             f"expected {CHECKPOINT_FORMAT!r}); write one with save_outcome_encoder."
         )
     version = payload.get("format_version")
     if version != CHECKPOINT_FORMAT_VERSION:
-        raise ValueError(
+        raise InputError(
             f"{str(path)!r} has format_version {version!r}; this version of torchrl_core reads "
             f"only version {CHECKPOINT_FORMAT_VERSION}. {_RETRAIN}"
         )
@@ -534,7 +535,7 @@ def load_outcome_encoder(
         >>> load_outcome_encoder("/nonexistent/f_phi.pt")
         Traceback (most recent call last):
         ...
-        FileNotFoundError: no outcome-encoder checkpoint at '/nonexistent/f_phi.pt'.
+        torchrl_core.errors.InputFileNotFoundError: no outcome-encoder checkpoint at '/nonexistent/f_phi.pt'.
     """
     path = Path(path)
     payload = _read_checkpoint(path, map_location)
@@ -544,7 +545,7 @@ def load_outcome_encoder(
     encoder.to(next(iter(payload["state_dict"].values())).device)
     stored = payload.get("fingerprint")
     if stored is not None and stored != encoder_fingerprint(encoder):
-        raise ValueError(
+        raise InputError(
             f"{str(path)!r}: the weights do not match the stored fingerprint {stored!r} "
             "(corrupted or edited file)."
         )

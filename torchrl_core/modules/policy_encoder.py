@@ -7,6 +7,7 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import nn
 
+from torchrl_core.errors import InputError
 from torchrl_core.modules.encoders import PointNetEncoder, StateEncoder
 
 __all__ = ["ChunkObservationEncoder"]
@@ -79,14 +80,14 @@ class ChunkObservationEncoder(nn.Module):
     ) -> None:
         super().__init__()
         if point_cloud_key is None and agent_pos_key is None and state_key is None:
-            raise ValueError(
+            raise InputError(
                 "ChunkObservationEncoder needs at least one of point_cloud_key, agent_pos_key "
                 "or state_key."
             )
         if n_obs_steps <= 0:
-            raise ValueError(f"n_obs_steps must be positive, got {n_obs_steps}.")
+            raise InputError(f"n_obs_steps must be positive, got {n_obs_steps}.")
         if state_key is not None and (state_dim is None or state_dim <= 0):
-            raise ValueError(
+            raise InputError(
                 f"state_key={state_key!r} needs a positive state_dim, got {state_dim}."
             )
         self.point_cloud_key = point_cloud_key
@@ -119,14 +120,14 @@ class ChunkObservationEncoder(nn.Module):
 
     def _get(self, obs: Mapping[str, torch.Tensor], key: str, feature_dims: int) -> torch.Tensor:
         if key not in obs.keys():
-            raise ValueError(
+            raise InputError(
                 f"ChunkObservationEncoder: observation key {key!r} is missing "
                 f"(got keys {sorted(map(str, obs.keys()))})."
             )
         value = obs[key]
         time_dim = value.dim() - feature_dims - 1
         if time_dim < 0 or value.shape[time_dim] != self.n_obs_steps:
-            raise ValueError(
+            raise InputError(
                 f"ChunkObservationEncoder: {key!r} must have shape [..., n_obs_steps="
                 f"{self.n_obs_steps}, <{feature_dims} feature dims>], got {tuple(value.shape)}."
             )
@@ -139,17 +140,17 @@ class ChunkObservationEncoder(nn.Module):
         if self.point_encoder is not None:
             points = self._get(obs, self.point_cloud_key, 2)
             if points.shape[-1] < self.pc_channels:
-                raise ValueError(
+                raise InputError(
                     f"ChunkObservationEncoder: {self.point_cloud_key!r} needs at least "
                     f"{self.pc_channels} channels per point, got {tuple(points.shape)}."
                 )
             if not torch.isfinite(points).all():
-                raise ValueError(
+                raise InputError(
                     f"ChunkObservationEncoder: {self.point_cloud_key!r} (shape "
                     f"{tuple(points.shape)}) holds NaN or inf coordinates."
                 )
             if self.num_points is not None and points.shape[-2] != self.num_points:
-                raise ValueError(
+                raise InputError(
                     f"ChunkObservationEncoder: {self.point_cloud_key!r} has "
                     f"{points.shape[-2]} points per cloud (shape {tuple(points.shape)}); this "
                     f"encoder was trained on {self.num_points}-point clouds. Make the env with "
@@ -159,7 +160,7 @@ class ChunkObservationEncoder(nn.Module):
         if self.agent_mlp is not None:
             agent_pos = self._get(obs, self.agent_pos_key, 1)
             if agent_pos.shape[-1] != self.agent_pos_dim:
-                raise ValueError(
+                raise InputError(
                     f"ChunkObservationEncoder: {self.agent_pos_key!r} must have "
                     f"{self.agent_pos_dim} features, got {tuple(agent_pos.shape)}."
                 )
@@ -168,7 +169,7 @@ class ChunkObservationEncoder(nn.Module):
             features.append(self.state_encoder(self._get(obs, self.state_key, 1)))
         lead = features[0].shape[:-2]
         if any(f.shape[:-2] != lead for f in features):
-            raise ValueError(
+            raise InputError(
                 "ChunkObservationEncoder: observation entries have different batch shapes: "
                 f"{[tuple(f.shape[:-1]) for f in features]}."
             )

@@ -15,6 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from torchrl_core.errors import InputError
+
 __all__ = ["UNET_PRESETS", "ConditionalUnet1D", "SinusoidalTimeEmbedding"]
 
 #: ``down_dims`` presets: ``"cpu"`` is what fits 2 CPU threads, ``"paper"`` is DP3 / Diffusion
@@ -41,7 +43,7 @@ class SinusoidalTimeEmbedding(nn.Module):
     def __init__(self, dim: int, time_scale: float = 1.0) -> None:
         super().__init__()
         if dim <= 0 or dim % 2:
-            raise ValueError(f"time embedding dim must be a positive even int, got {dim}.")
+            raise InputError(f"time embedding dim must be a positive even int, got {dim}.")
         self.dim = int(dim)
         self.time_scale = float(time_scale)
         half = self.dim // 2
@@ -75,7 +77,7 @@ class _SameConv1d(nn.Conv1d):
 
     def __init__(self, in_ch: int, out_ch: int, kernel_size: int) -> None:
         if kernel_size % 2 == 0:
-            raise ValueError(f"kernel_size must be odd for 'same' padding, got {kernel_size}.")
+            raise InputError(f"kernel_size must be odd for 'same' padding, got {kernel_size}.")
         super().__init__(in_ch, out_ch, kernel_size, padding=kernel_size // 2)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -180,19 +182,19 @@ class ConditionalUnet1D(nn.Module):
         super().__init__()
         down_dims = tuple(int(d) for d in down_dims)
         if action_dim <= 0 or global_cond_dim < 0:
-            raise ValueError(
+            raise InputError(
                 f"action_dim must be positive and global_cond_dim non-negative, got "
                 f"{action_dim}, {global_cond_dim}."
             )
         if not down_dims or any(d <= 0 or d % n_groups for d in down_dims):
-            raise ValueError(
+            raise InputError(
                 f"down_dims must be non-empty positive multiples of n_groups={n_groups}, "
                 f"got {down_dims}."
             )
         if kernel_size <= 0 or kernel_size % 2 == 0:
-            raise ValueError(f"kernel_size must be a positive odd int, got {kernel_size}.")
+            raise InputError(f"kernel_size must be a positive odd int, got {kernel_size}.")
         if num_time_inputs <= 0:
-            raise ValueError(f"num_time_inputs must be positive, got {num_time_inputs}.")
+            raise InputError(f"num_time_inputs must be positive, got {num_time_inputs}.")
         self.action_dim = int(action_dim)
         self.global_cond_dim = int(global_cond_dim)
         self.num_time_inputs = int(num_time_inputs)
@@ -247,7 +249,7 @@ class ConditionalUnet1D(nn.Module):
             t = t[:, None]
         if t.dim() != 2 or t.shape[-1] != self.num_time_inputs or t.shape[0] not in (1, batch):
             expected = "[B]" if self.num_time_inputs == 1 else f"[B, {self.num_time_inputs}]"
-            raise ValueError(
+            raise InputError(
                 f"expected timestep of shape {expected} with B={batch}, got {tuple(t.shape)}."
             )
         return t.expand(batch, -1)
@@ -261,7 +263,7 @@ class ConditionalUnet1D(nn.Module):
         """Maps ``sample [B, H, A]``, ``timestep [B]`` / ``[B, k]`` (int or float) and
         ``global_cond [B, C]`` to an output of shape ``[B, H, A]``."""
         if sample.dim() != 3 or sample.shape[-1] != self.action_dim or sample.shape[1] == 0:
-            raise ValueError(
+            raise InputError(
                 f"expected sample of shape [B, H, {self.action_dim}], got {tuple(sample.shape)}."
             )
         batch = sample.shape[0]
@@ -270,7 +272,7 @@ class ConditionalUnet1D(nn.Module):
         if self.global_cond_dim:
             if global_cond is None or global_cond.shape != (batch, self.global_cond_dim):
                 got = None if global_cond is None else tuple(global_cond.shape)
-                raise ValueError(
+                raise InputError(
                     f"expected global_cond of shape [{batch}, {self.global_cond_dim}], got {got}."
                 )
             parts.append(global_cond.to(parts[0].dtype))

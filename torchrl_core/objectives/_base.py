@@ -11,6 +11,7 @@ from torch import nn
 from torchrl.objectives.common import LossModule
 
 from torchrl_core._validation import check_tensor, run_encoder
+from torchrl_core.errors import InputError, InputTypeError
 
 __all__: list[str] = []
 
@@ -19,7 +20,7 @@ _REDUCTIONS = ("mean", "sum", "none")
 
 def _check_reduction(reduction: str) -> str:
     if reduction not in _REDUCTIONS:
-        raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}.")
+        raise InputError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}.")
     return reduction
 
 
@@ -63,7 +64,9 @@ def _as_module(head: nn.Module | Callable[[torch.Tensor], torch.Tensor], name: s
     if isinstance(head, nn.Module):
         return head
     if not callable(head):
-        raise TypeError(f"{name} must be an nn.Module or a callable, got {type(head).__name__}.")
+        raise InputTypeError(
+            f"{name} must be an nn.Module or a callable, got {type(head).__name__}."
+        )
     return _CallableHead(head)
 
 
@@ -143,7 +146,7 @@ class _OutcomeLoss(LossModule):
         """
         shape = tensordict.batch_size if rows is None else rows.shape[:-1]
         if tensordict.batch_size.numel() == 0 or shape.numel() == 0:
-            raise ValueError(
+            raise InputError(
                 f"{type(self).__name__}: the batch is empty (batch size "
                 f"{tuple(tensordict.batch_size)}, rows {tuple(shape)}); a loss needs at least "
                 "one row."

@@ -19,6 +19,7 @@ from torchrl_core._chunk import (
     masked_mean_per_row,
 )
 from torchrl_core._validation import check_int
+from torchrl_core.errors import InputError
 from torchrl_core.objectives._base import _check_reduction, _OutcomeLoss
 from torchrl_core.objectives.diffusion_schedule import DiffusionScheduleConfig
 
@@ -168,7 +169,7 @@ class DiffusionChunkLoss(_OutcomeLoss):
         chunk = self._require(tensordict, "action")
         batch = check_condition(name, cond, k.condition)
         if batch.numel() == 0:
-            raise ValueError(
+            raise InputError(
                 f"{name}: the batch is empty (condition {k.condition!r} of shape "
                 f"{tuple(cond.shape)}); a loss needs at least one row."
             )
@@ -191,7 +192,7 @@ class DiffusionChunkLoss(_OutcomeLoss):
         noisy = self.noise_scheduler.add_noise(x0, noise, timesteps)
         pred = self.net(noisy, timesteps, cond)
         if pred.shape != x0.shape:
-            raise ValueError(
+            raise InputError(
                 f"{name}: the net returned shape {tuple(pred.shape)}, expected {tuple(x0.shape)}."
             )
         target = x0 if self.schedule.prediction_type == "sample" else noise

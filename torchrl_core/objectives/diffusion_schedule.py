@@ -10,6 +10,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import Literal
 
+from torchrl_core.errors import InputError
+
 __all__ = ["DiffusionScheduleConfig"]
 
 _PREDICTION_TYPES = ("sample", "epsilon")
@@ -52,11 +54,11 @@ class DiffusionScheduleConfig:
 
     def __post_init__(self) -> None:
         if self.prediction_type not in _PREDICTION_TYPES:
-            raise ValueError(
+            raise InputError(
                 f"prediction_type must be one of {_PREDICTION_TYPES}, got {self.prediction_type!r}."
             )
         if int(self.num_train_timesteps) < 1:
-            raise ValueError(f"num_train_timesteps must be >= 1, got {self.num_train_timesteps}.")
+            raise InputError(f"num_train_timesteps must be >= 1, got {self.num_train_timesteps}.")
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -72,7 +74,7 @@ class DiffusionScheduleConfig:
         from diffusers import DDIMScheduler
 
         if not 1 <= int(num_inference_steps) <= self.num_train_timesteps:
-            raise ValueError(
+            raise InputError(
                 f"num_inference_steps must be in [1, {self.num_train_timesteps}], "
                 f"got {num_inference_steps}."
             )

@@ -19,6 +19,7 @@ from torchrl_core._chunk import (
     masked_mean_per_row,
 )
 from torchrl_core._validation import check_int, check_number
+from torchrl_core.errors import InputError
 from torchrl_core.objectives._base import _check_reduction, _OutcomeLoss
 
 __all__ = ["MeanFlowLoss", "dispersive_loss"]
@@ -202,7 +203,7 @@ class MeanFlowLoss(_OutcomeLoss):
         ):
             check_number(value, arg, owner=type(self).__name__)
         if dispersive_weight < 0 or not dispersive_temperature > 0:
-            raise ValueError(
+            raise InputError(
                 "dispersive_weight must be >= 0 and dispersive_temperature > 0, got "
                 f"{dispersive_weight!r}, {dispersive_temperature!r}."
             )
@@ -211,24 +212,24 @@ class MeanFlowLoss(_OutcomeLoss):
                 net.get_submodule(dispersive_layer)
             except AttributeError as err:
                 names = [n for n, _ in net.named_modules() if n][:12]
-                raise ValueError(
+                raise InputError(
                     f"dispersive_layer {dispersive_layer!r} is not a submodule of the net "
                     f"(some of its submodules: {names})."
                 ) from err
         if not 0.0 <= flow_ratio <= 1.0:
-            raise ValueError(f"flow_ratio must be in [0, 1], got {flow_ratio!r}.")
+            raise InputError(f"flow_ratio must be in [0, 1], got {flow_ratio!r}.")
         if time_distribution not in _TIME_DISTRIBUTIONS:
-            raise ValueError(
+            raise InputError(
                 f"time_distribution must be one of {_TIME_DISTRIBUTIONS}, got {time_distribution!r}."
             )
         if not time_sigma > 0:
-            raise ValueError(f"time_sigma must be > 0, got {time_sigma!r}.")
+            raise InputError(f"time_sigma must be > 0, got {time_sigma!r}.")
         if adaptive_p < 0 or not adaptive_c > 0:
-            raise ValueError(
+            raise InputError(
                 f"adaptive_p must be >= 0 and adaptive_c > 0, got {adaptive_p!r}, {adaptive_c!r}."
             )
         if jvp not in _JVP_IMPLS:
-            raise ValueError(f"jvp must be one of {_JVP_IMPLS}, got {jvp!r}.")
+            raise InputError(f"jvp must be one of {_JVP_IMPLS}, got {jvp!r}.")
         super().__init__()
         self.net = net
         self.horizon = int(horizon)
@@ -358,7 +359,7 @@ class MeanFlowLoss(_OutcomeLoss):
         chunk = self._require(tensordict, "action")
         batch = check_condition(name, cond, k.condition)
         if batch.numel() == 0:
-            raise ValueError(
+            raise InputError(
                 f"{name}: the batch is empty (condition {k.condition!r} of shape "
                 f"{tuple(cond.shape)}); a loss needs at least one row."
             )
@@ -378,7 +379,7 @@ class MeanFlowLoss(_OutcomeLoss):
         r, t = self.sample_times(n, device=x.device, dtype=x.dtype)
         u, u_tgt, features = self._predict(x, noise, r, t, cond)
         if u.shape != x.shape:
-            raise ValueError(
+            raise InputError(
                 f"{name}: the net returned shape {tuple(u.shape)}, expected {tuple(x.shape)}."
             )
         delta_sq = masked_mean_per_row((u - u_tgt).pow(2), valid)

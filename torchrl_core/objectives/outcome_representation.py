@@ -13,6 +13,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from torchrl_core._validation import check_number
+from torchrl_core.errors import InputError, InputTypeError, RunError
 from torchrl_core.objectives._base import _as_module, _OutcomeLoss, _prefixed
 from torchrl_core.objectives.terminal_classification import TerminalClassificationLoss
 from torchrl_core.objectives.terminal_nce import TerminalNCELoss
@@ -181,14 +182,14 @@ class OutcomeRepresentationLoss(_OutcomeLoss):
             "lambda_term": check_number(lambda_term, "lambda_term", minimum=0.0),
         }
         if not any(weights.values()):
-            raise ValueError("At least one of lambda_nce, lambda_ttg and lambda_term must be > 0.")
+            raise InputError("At least one of lambda_nce, lambda_ttg and lambda_term must be > 0.")
         if terminal_head is None:
             heads = heads_or_ttg_head
             if not (
                 callable(getattr(heads, "time_to_goal", None))
                 and callable(getattr(heads, "terminal_logit", None))
             ):
-                raise TypeError(
+                raise InputTypeError(
                     "Pass either an object with .time_to_goal(z) and .terminal_logit(z) methods "
                     "(e.g. OutcomeHeads) or two heads: OutcomeRepresentationLoss(encoder, "
                     f"ttg_head, terminal_head). Got {type(heads).__name__} and no terminal_head."
@@ -307,7 +308,7 @@ class OutcomeRepresentationLoss(_OutcomeLoss):
         """
         active = self._active()
         if not active:
-            raise RuntimeError("All of lambda_nce, lambda_ttg and lambda_term are 0.")
+            raise RunError("All of lambda_nce, lambda_ttg and lambda_term are 0.")
         tensordict = tensordict.copy()  # the shared step embedding is written in the copy only
         if any(sub is not self.nce_loss for _, sub, _ in active):
             key = self.tensor_keys.step_embedding

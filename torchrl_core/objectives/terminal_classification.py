@@ -14,6 +14,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from torchrl_core._validation import check_number
+from torchrl_core.errors import InputError
 from torchrl_core.objectives._base import _as_module, _check_reduction, _OutcomeLoss, _prefixed
 from torchrl_core.objectives.time_to_goal import _like
 
@@ -97,7 +98,7 @@ class TerminalClassificationLoss(_OutcomeLoss):
             try:
                 check_number(pos_weight, "pos_weight", positive=True)
             except ValueError as err:
-                raise ValueError(f"{err.args[0][:-1]} (or None).") from None
+                raise InputError(f"{err.args[0][:-1]} (or None).") from None
         super().__init__()
         self.encoder = encoder
         self.terminal_head = _as_module(terminal_head, "terminal_head")

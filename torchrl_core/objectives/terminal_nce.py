@@ -14,6 +14,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from torchrl_core._validation import check_number, integer_ids
+from torchrl_core.errors import InputError, InputTypeError
 from torchrl_core.objectives._base import _check_reduction, _OutcomeLoss, _prefixed
 
 __all__ = ["TerminalNCELoss"]
@@ -164,7 +165,7 @@ class TerminalNCELoss(_OutcomeLoss):
         gather: Callable[[torch.Tensor], torch.Tensor] | None = None,
     ) -> None:
         if gather is not None and not callable(gather):
-            raise TypeError(f"gather must be a callable or None, got {type(gather).__name__}.")
+            raise InputTypeError(f"gather must be a callable or None, got {type(gather).__name__}.")
         temperature = check_number(temperature, "temperature", positive=True)
         super().__init__()
         self.encoder = encoder
@@ -258,19 +259,19 @@ class TerminalNCELoss(_OutcomeLoss):
             required=not self.in_batch_negatives,
         )
         if h.shape != p.shape:
-            raise ValueError(
+            raise InputError(
                 f"anchor and positive embeddings differ in shape: {tuple(h.shape)} vs "
                 f"{tuple(p.shape)}."
             )
         if n is not None and (
             n.ndim != h.ndim + 1 or n.shape[:-2] != h.shape[:-1] or n.shape[-1] != h.shape[-1]
         ):
-            raise ValueError(
+            raise InputError(
                 f"negatives embeddings must be [*B, M, D] for anchors [*B, D] = {tuple(h.shape)}, "
                 f"got {tuple(n.shape)}."
             )
         if n is not None and n.shape[-2] == 0 and not self.in_batch_negatives:
-            raise ValueError(
+            raise InputError(
                 f"{type(self).__name__}: the negatives {self.tensor_keys.negatives!r} hold M=0 "
                 "negatives per anchor and in_batch_negatives is off: InfoNCE needs negatives "
                 "(the loss would be 0)."
@@ -293,7 +294,7 @@ class TerminalNCELoss(_OutcomeLoss):
             if self.gather is not None:
                 task = self.gather(task)
             if task.shape[0] != h.shape[0]:
-                raise ValueError(f"task_id has {task.shape[0]} entries for {h.shape[0]} anchors.")
+                raise InputError(f"task_id has {task.shape[0]} entries for {h.shape[0]} anchors.")
             others_valid = task.unsqueeze(-1) != task.unsqueeze(0)  # same task -> masked out
 
         directions = [

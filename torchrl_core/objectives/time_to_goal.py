@@ -14,6 +14,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from torchrl_core._validation import check_number
+from torchrl_core.errors import InputError
 from torchrl_core.objectives._base import _as_module, _check_reduction, _OutcomeLoss, _prefixed
 
 __all__ = ["TimeToGoalLoss"]
@@ -24,7 +25,7 @@ def _like(value: torch.Tensor, ref: torch.Tensor, name: str) -> torch.Tensor:
     if value.shape == ref.shape:
         return value
     if value.numel() != ref.numel():
-        raise ValueError(
+        raise InputError(
             f"{name} of shape {tuple(value.shape)} does not match the prediction "
             f"{tuple(ref.shape)}."
         )

@@ -13,6 +13,8 @@ from typing import Any
 
 import torch
 
+from torchrl_core.errors import InputError, RunError
+
 __all__ = [
     "ACCEPTED_DEVICES",
     "check_device_name",
@@ -35,11 +37,11 @@ def check_device_name(device: Any) -> str:
         >>> check_device_name("gpu")
         Traceback (most recent call last):
         ...
-        ValueError: unknown device 'gpu'; accepted values: 'cpu', 'cuda', 'cuda:N' (N a GPU index, e.g. 'cuda:0') or 'mps'.
+        torchrl_core.errors.InputError: unknown device 'gpu'; accepted values: 'cpu', 'cuda', 'cuda:N' (N a GPU index, e.g. 'cuda:0') or 'mps'.
     """
     name = str(device) if isinstance(device, torch.device) else device
     if not isinstance(name, str) or not _DEVICE_NAME.fullmatch(name.strip().lower()):
-        raise ValueError(
+        raise InputError(
             f"unknown device {device!r}; accepted values: 'cpu', 'cuda', 'cuda:N' (N a GPU "
             "index, e.g. 'cuda:0') or 'mps'."
         )
@@ -64,7 +66,7 @@ def resolve_device(device: Any) -> torch.device:
     resolved = torch.device(name)
     if resolved.type == "cuda":
         if not torch.cuda.is_available():
-            raise RuntimeError(
+            raise RunError(
                 f"device={name!r} asks for CUDA, but torch.cuda.is_available() is False on this "
                 f"machine (torch {torch.__version__}, built "
                 + (f"with CUDA {torch.version.cuda}" if torch.version.cuda else "without CUDA")
@@ -75,12 +77,12 @@ def resolve_device(device: Any) -> torch.device:
         if resolved.index is None:
             resolved = torch.device("cuda", torch.cuda.current_device())
         elif resolved.index >= count:
-            raise ValueError(
+            raise InputError(
                 f"device={name!r}: this machine has {count} CUDA device(s), cuda:0 to "
                 f"cuda:{count - 1}."
             )
     elif resolved.type == "mps" and not torch.backends.mps.is_available():
-        raise RuntimeError(
+        raise RunError(
             f"device={name!r} asks for Apple's MPS, but torch.backends.mps.is_available() is "
             "False on this machine: use device='cpu' (CLI: --device cpu)."
         )

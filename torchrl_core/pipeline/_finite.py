@@ -15,13 +15,15 @@ from collections.abc import Iterable
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_core.errors import InputError
+
 NON_FINITE_POLICIES = ("raise", "skip")
 MAX_CONSECUTIVE_SKIPS = 10
 
 
 def check_non_finite_policy(value: str) -> str:
     if value not in NON_FINITE_POLICIES:
-        raise ValueError(
+        raise InputError(
             f"on_non_finite must be one of {list(NON_FINITE_POLICIES)}, got {value!r}."
         )
     return value
@@ -44,7 +46,7 @@ def check_finite_frames(frames: TensorDictBase, stage: str) -> None:
                 where.append(f"{name} {int(frames[name][first])}")
         problems.append(f"{key!r} in {int((~finite).sum())} frames (first: {', '.join(where)})")
     if problems:
-        raise ValueError(
+        raise InputError(
             f"{stage}: the demonstrations hold non-finite values (NaN/inf): "
             + "; ".join(problems)
             + ". Training on them would corrupt the weights: fix or regenerate those datasets."

@@ -7,6 +7,8 @@ from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
+from torchrl_core.errors import InputError, OutputExistsError
+
 CHECKPOINT = "checkpoint.pt"
 
 
@@ -23,12 +25,12 @@ def prepare_run_dir(
         if resume and checkpoint.exists():
             return checkpoint
         if not overwrite:
-            raise FileExistsError(
+            raise OutputExistsError(
                 f"{out} is not empty; pass resume=True (CLI: --resume) to continue its run, or "
                 "overwrite=True (CLI: --overwrite) to start again."
             )
         if not (out / marker).exists() and not checkpoint.exists():
-            raise FileExistsError(
+            raise OutputExistsError(
                 f"{out} holds something other than a {what} run; not replacing it."
             )
         shutil.rmtree(out)
@@ -42,7 +44,7 @@ def check_resumable(
     """Refuses to resume a run whose result-changing settings differ from ``wanted``."""
     differ = [k for k in wanted if k not in may_change and saved.get(k) != wanted[k]]
     if differ:
-        raise ValueError(
+        raise InputError(
             f"Cannot resume {path}: it was trained with other settings ({', '.join(differ)}). "
             "Start a new run (another out folder, or overwrite)."
         )

@@ -14,6 +14,8 @@ import sys
 from collections.abc import Collection, Sequence
 from typing import Any
 
+from torchrl_core.errors import InputError
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - Python 3.10
@@ -38,9 +40,9 @@ def parse_config_text(text: str, source: str) -> dict[str, Any]:
         else:
             data = tomllib.loads(text)
     except (json.JSONDecodeError, tomllib.TOMLDecodeError) as err:
-        raise ValueError(f"bad config file {source}: {err}") from err
+        raise InputError(f"bad config file {source}: {err}") from err
     if not isinstance(data, dict):
-        raise ValueError(f"bad config file {source}: expected a table of settings at the top.")
+        raise InputError(f"bad config file {source}: expected a table of settings at the top.")
     return data
 
 
@@ -56,7 +58,7 @@ def parse_override(item: str) -> tuple[list[str], Any]:
     key, sep, raw = item.partition("=")
     path = key.strip().split(".")
     if not sep or not all(path):
-        raise ValueError(f"bad override {item!r}: write KEY=VALUE, e.g. stage3.epochs=5.")
+        raise InputError(f"bad override {item!r}: write KEY=VALUE, e.g. stage3.epochs=5.")
     try:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:
@@ -83,13 +85,13 @@ def apply_overrides(
         >>> apply_overrides({}, ["epochs=5"], ["stage3"])
         Traceback (most recent call last):
         ...
-        ValueError: unknown setting 'epochs' in override 'epochs=5': the config's settings are ['stage3'].
+        torchrl_core.errors.InputError: unknown setting 'epochs' in override 'epochs=5': the config's settings are ['stage3'].
     """
     out = json.loads(json.dumps(data))  # a deep copy of plain data
     for item in overrides:
         path, value = parse_override(item)
         if path[0] not in accepted:
-            raise ValueError(
+            raise InputError(
                 f"unknown setting {path[0]!r} in override {item!r}: the config's settings are "
                 f"{sorted(accepted)}."
             )
@@ -107,7 +109,7 @@ def _child(node: dict | list, part: str, item: str, where: str) -> dict | list:
     else:
         child = node[part] = {} if node.get(part) is None else node[part]
     if not isinstance(child, (dict, list)):
-        raise ValueError(f"bad override {item!r}: {where!r} is not a table.")
+        raise InputError(f"bad override {item!r}: {where!r} is not a table.")
     return child
 
 
@@ -120,7 +122,7 @@ def _set(node: dict | list, part: str, value: Any, item: str) -> None:
 
 def _index(node: list, part: str, item: str) -> int:
     if not part.isdigit() or int(part) >= len(node):
-        raise ValueError(
+        raise InputError(
             f"bad override {item!r}: {part!r} is not an index of a list of {len(node)} entries."
         )
     return int(part)

@@ -28,6 +28,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl import torchrl_logger
 
+from torchrl_core.errors import InputError, RunError
 from torchrl_core.pipeline._device import check_device_name, resolve_device
 
 __all__ = [
@@ -76,13 +77,13 @@ def shard_bounds(batch_size: int, rank: int, world_size: int) -> tuple[int, int]
         >>> shard_bounds(10, 0, 4)
         Traceback (most recent call last):
         ...
-        ValueError: batch_size 10 is not a multiple of the 4 processes (WORLD_SIZE): each rank trains on an equal slice of the global batch; use e.g. batch_size=8 or 12.
+        torchrl_core.errors.InputError: batch_size 10 is not a multiple of the 4 processes (WORLD_SIZE): each rank trains on an equal slice of the global batch; use e.g. batch_size=8 or 12.
     """
     if world_size < 1 or not 0 <= rank < world_size:
-        raise ValueError(f"rank {rank} is not in [0, world_size={world_size}).")
+        raise InputError(f"rank {rank} is not in [0, world_size={world_size}).")
     if batch_size % world_size:
         lower = batch_size - batch_size % world_size
-        raise ValueError(
+        raise InputError(
             f"batch_size {batch_size} is not a multiple of the {world_size} processes "
             "(WORLD_SIZE): each rank trains on an equal slice of the global batch; use e.g. "
             f"batch_size={lower or world_size} or {lower + world_size}."
@@ -331,7 +332,7 @@ class DistributedContext:
         for r, other in enumerate(digests[1:], start=1):
             if other != digests[0]:
                 names = [a[0] for a, b in zip(digests[0], other, strict=False) if a != b]
-                raise RuntimeError(
+                raise RunError(
                     f"the {what} replicas diverged: rank {r} differs from rank 0 in "
                     f"{names[:5] or 'its entries'}; the ranks must run identical code and data."
                 )
@@ -372,7 +373,7 @@ def init_distributed(
     if not initialized and not launched_by_torchrun():
         return DistributedContext(device=resolve_device(name))
     if not dist.is_available():
-        raise RuntimeError("this torch build has no torch.distributed: it cannot run DDP.")
+        raise RunError("this torch build has no torch.distributed: it cannot run DDP.")
     if initialized:
         rank, world = dist.get_rank(), dist.get_world_size()
         local_rank = int(os.environ.get("LOCAL_RANK", rank))
@@ -381,15 +382,15 @@ def init_distributed(
             rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
             local_rank = int(os.environ.get("LOCAL_RANK", rank))
         except ValueError as err:
-            raise ValueError(
+            raise InputError(
                 "torchrun's RANK, WORLD_SIZE and LOCAL_RANK must be integers, got "
                 + ", ".join(f"{k}={os.environ.get(k)!r}" for k in TORCHRUN_ENV_VARS[:3])
             ) from err
         if not 0 <= rank < world:
-            raise ValueError(f"RANK={rank} is not in [0, WORLD_SIZE={world}).")
+            raise InputError(f"RANK={rank} is not in [0, WORLD_SIZE={world}).")
     kind = torch.device(name)
     if kind.type == "mps":
-        raise ValueError(
+        raise InputError(
             "DDP does not run on Apple's MPS: under torchrun use device='cpu' (gloo) or "
             "device='cuda' (nccl)."
         )
@@ -398,12 +399,12 @@ def init_distributed(
             resolve_device(name)  # raises its clear "no CUDA" error
         count = torch.cuda.device_count()
         if local_rank >= count:
-            raise RuntimeError(
+            raise RunError(
                 f"LOCAL_RANK={local_rank} but this machine has {count} CUDA device(s): start at "
                 f"most {count} processes per node (torchrun --nproc_per_node={count})."
             )
         if kind.index is not None and kind.index != local_rank and world > 1:
-            raise ValueError(
+            raise InputError(
                 f"device={name!r}: under torchrun every rank uses cuda:LOCAL_RANK (here "
                 f"cuda:{local_rank}); pass device='cuda' and choose GPUs with "
                 "CUDA_VISIBLE_DEVICES."
@@ -417,7 +418,7 @@ def init_distributed(
     if initialized:
         backend = str(dist.get_backend())
         if resolved.type == "cpu" and backend == "nccl":
-            raise ValueError(
+            raise InputError(
                 "the process group uses nccl, which cannot reduce CPU tensors: train with "
                 "device='cuda', or initialise the group with backend 'gloo'."
             )
@@ -571,7 +572,7 @@ class OutcomeTrainingStep(nn.Module):
         if sub.reduction == "sum":
             # the global sum is the slices' sum: DDP's average of world_size * local sums
             return float(self.ctx.world_size), mean
-        raise ValueError(
+        raise InputError(
             f"{type(sub).__name__}(reduction={sub.reduction!r}) cannot be trained under DDP: a "
             "loss must be a scalar; accepted reductions: 'mean', 'sum'."
         )

@@ -45,6 +45,7 @@ from tqdm.auto import tqdm
 
 from torchrl_core._ray import _import_ray, one_line_reason, ordered_actor_map
 from torchrl_core._validation import check_int
+from torchrl_core.errors import InputError, RunError
 
 __all__ = [
     "EVAL_BACKENDS",
@@ -162,7 +163,7 @@ class _RoundRunner:
         max_retries: int,
     ) -> None:
         if len(env.batch_size) != 1:
-            raise ValueError(
+            raise InputError(
                 f"evaluate_policy needs a batched env with batch_size [num_envs], got "
                 f"{tuple(env.batch_size)} (wrap it in a SerialEnv, or use make_policy_env)."
             )
@@ -244,7 +245,7 @@ class _RoundRunner:
                     )
                 )
                 if not isinstance(self.base, BatchedEnvBase):
-                    raise RuntimeError(
+                    raise RunError(
                         f"evaluation: round {r} failed ({reason}) and a "
                         f"{type(self.base).__name__} cannot be restarted: evaluate in a SerialEnv "
                         "or ParallelEnv (make_policy_env) to get retries."
@@ -306,7 +307,7 @@ def _merge(
                     {"episode": episode, "round": out["round"], "env": j, "reason": out["error"]}
                 )
     if errors and len(errors) == episodes:
-        raise RuntimeError(
+        raise RunError(
             f"evaluation failed: every round failed on an env fault after its retries; "
             f"last reason: {errors[-1]['reason']}"
         )
@@ -334,7 +335,7 @@ def _merge(
 def _check_common(episodes: int, exploration: str) -> None:
     check_int(episodes, "episodes", minimum=1)
     if exploration not in _EXPLORATION:
-        raise ValueError(
+        raise InputError(
             f"unknown exploration {exploration!r}; accepted values: {list(_EXPLORATION)}."
         )
 
@@ -604,24 +605,24 @@ def check_eval_backend(backend: str, workers: int | None, num_envs: int) -> int:
         >>> check_eval_backend("threads", None, 4)
         Traceback (most recent call last):
         ...
-        ValueError: unknown evaluation backend 'threads'; accepted values: ['serial', 'parallel', 'ray'].
+        torchrl_core.errors.InputError: unknown evaluation backend 'threads'; accepted values: ['serial', 'parallel', 'ray'].
     """
     if backend not in EVAL_BACKENDS:
-        raise ValueError(
+        raise InputError(
             f"unknown evaluation backend {backend!r}; accepted values: {list(EVAL_BACKENDS)}."
         )
     if workers is not None:
         check_int(workers, "workers", minimum=1)
     if backend == "serial":
         if workers not in (None, 1):
-            raise ValueError(
+            raise InputError(
                 f"the serial backend runs in this process (workers=1), got workers={workers}; "
                 "use backend='parallel' (one process per env) or 'ray'."
             )
         return 1
     if backend == "parallel":
         if workers not in (None, num_envs):
-            raise ValueError(
+            raise InputError(
                 f"the parallel backend (TorchRL's ParallelEnv) runs one worker process per env: "
                 f"workers={workers} differs from num_envs={num_envs}; set num_envs={workers}."
             )

@@ -27,6 +27,7 @@ from torchrl_core._validation import (
 )
 from torchrl_core.data.dataset import DemoDataset, find_demo_datasets, read_metadata
 from torchrl_core.data.terminal_sampler import DEFAULT_TERMINAL_WINDOW, build_outcome_frames
+from torchrl_core.errors import InputError, InputFileNotFoundError, InputTypeError, UnknownKeyError
 from torchrl_core.modules.outcome import encoder_fingerprint
 from torchrl_core.prototypes import (
     PROTOTYPE_METHODS,
@@ -105,7 +106,7 @@ def terminal_embeddings(
         torch.Size([3, 64])
     """
     if not isinstance(encoder, nn.Module):
-        raise TypeError(f"encoder must be a torch.nn.Module, got {type(encoder).__name__}.")
+        raise InputTypeError(f"encoder must be a torch.nn.Module, got {type(encoder).__name__}.")
     check_module_has_data(encoder, "encoder")
     check_nested_key(obs_key, "obs_key", owner="terminal_embeddings")
     check_int(batch_size, "batch_size", minimum=1, owner="terminal_embeddings")
@@ -120,13 +121,13 @@ def terminal_embeddings(
             list(dataset_or_frames), obs_key, window=window, num_points=num_points
         )
     else:
-        raise TypeError(
+        raise InputTypeError(
             "dataset_or_frames must be a DemoDataset, a TensorDict (steps or outcome frames) or "
             f"a list of them, got {type(dataset_or_frames).__name__}."
         )
     terminal = frames.get("is_terminal").reshape(frames.shape[0], -1)[:, 0] > 0.5
     if not bool(terminal.any()):
-        raise ValueError(
+        raise InputError(
             "no successful terminal observation in the given data (only failed demos, or no "
             "episode); Stage II needs successful action-free demos."
         )
@@ -140,7 +141,7 @@ def terminal_embeddings(
     finally:
         encoder.train(was_training)
     if z.ndim != 2 or z.shape[0] != obs.shape[0]:
-        raise ValueError(
+        raise InputError(
             f"the encoder returned shape {tuple(z.shape)} for {obs.shape[0]} observations of "
             f"shape {tuple(obs.shape[1:])}; expected [{obs.shape[0]}, D]."
         )
@@ -150,19 +151,19 @@ def terminal_embeddings(
 def _check_frames(frames: TensorDictBase, obs_key: NestedKey) -> TensorDictBase:
     """Outcome frames (``"is_terminal"`` present) checked for what :func:`terminal_embeddings` reads."""
     if frames.batch_dims != 1 or frames.shape[0] == 0:
-        raise ValueError(
+        raise InputError(
             f"outcome frames must be a non-empty [F] TensorDict, got batch size "
             f"{tuple(frames.batch_size)}."
         )
     if obs_key not in frames.keys(True):
-        raise KeyError(
+        raise UnknownKeyError(
             f"the outcome frames have no {obs_key!r} (they hold "
             f"{sorted(map(str, frames.keys(True, True)))}); pass obs_key=."
         )
     terminal = check_tensor(frames.get("is_terminal"), "is_terminal")
     check_tensor(frames.get(obs_key), repr(obs_key))
     if terminal.shape not in (frames.shape, (*frames.shape, 1)) or terminal.is_complex():
-        raise ValueError(
+        raise InputError(
             f"'is_terminal' of the outcome frames must be [F] or [F, 1] (F={frames.shape[0]}), "
             f"real-valued, got shape {tuple(terminal.shape)} and dtype {terminal.dtype}."
         )
@@ -187,7 +188,7 @@ def _collect_datasets(
         elif path.exists():
             paths = find_demo_datasets(path)
         else:
-            raise FileNotFoundError(f"no dataset folder or root at {str(path)!r}.")
+            raise InputFileNotFoundError(f"no dataset folder or root at {str(path)!r}.")
         for p in paths:
             found.setdefault(p.resolve(), p)
     chosen = []
@@ -257,13 +258,13 @@ def build_prototype_bank(
         >>> shutil.rmtree(root)
     """
     if method not in PROTOTYPE_METHODS:
-        raise ValueError(f"unknown method {method!r}; accepted values: {PROTOTYPE_METHODS}.")
+        raise InputError(f"unknown method {method!r}; accepted values: {PROTOTYPE_METHODS}.")
     check_int(num_clusters, "num_clusters", minimum=1, owner=_OWNER)
     check_int(top_k, "top_k", minimum=1, owner=_OWNER)
     check_int(window, "window", minimum=1, owner=_OWNER)
     check_int(seed, "seed", minimum=0, owner=_OWNER)
     if method == "topk" and top_k > num_clusters:
-        raise ValueError(
+        raise InputError(
             f"top_k={top_k} is larger than num_clusters={num_clusters}; choose top_k in "
             f"[1, {num_clusters}]."
         )
@@ -275,7 +276,7 @@ def build_prototype_bank(
             groups.setdefault(name, []).append(ds)
     missing = [t for t in (wanted or []) if t not in groups]
     if missing or not groups:
-        raise ValueError(
+        raise InputError(
             f"no action-free dataset for task(s) {missing or 'any'} in {datasets!r}; "
             "generate some with `torchrl-core generate --action-free-demos N`."
         )
@@ -286,7 +287,7 @@ def build_prototype_bank(
                 encoder, groups[name], obs_key=obs_key, window=window, num_points=num_points
             )
         except KeyError as err:  # a missing obs_key: a bad setting, not a lookup bug
-            raise ValueError(f"{name}: {err.args[0]}") from err
+            raise InputError(f"{name}: {err.args[0]}") from err
         n = z.shape[0]
         k, top = num_clusters, top_k
         if method == "topk" and n < num_clusters:

@@ -35,6 +35,7 @@ from torchrl_core.data.terminal_sampler import (
     TerminalContrastiveSampler,
     build_outcome_frames,
 )
+from torchrl_core.errors import InputError
 from torchrl_core.modules import (
     OutcomeEncoderConfig,
     encoder_preset,
@@ -147,7 +148,7 @@ class OutcomeTrainingConfig:
         >>> OutcomeTrainingConfig(data="data/demos", out="runs/encoder", eval_fraction=1.0)
         Traceback (most recent call last):
         ...
-        ValueError: eval_fraction must be in [0, 1), got 1.0.
+        torchrl_core.errors.InputError: eval_fraction must be in [0, 1), got 1.0.
     """
 
     data: list[str]
@@ -187,7 +188,7 @@ class OutcomeTrainingConfig:
         ]
         self.device = check_device_name(self.device)
         if not 0.0 <= self.eval_fraction < 1.0:
-            raise ValueError(f"eval_fraction must be in [0, 1), got {self.eval_fraction}.")
+            raise InputError(f"eval_fraction must be in [0, 1), got {self.eval_fraction}.")
         counts = ("batch_size", "max_steps", "log_every", "checkpoint_every", "window")
         for name in (*counts, "num_negatives", "num_step_frames"):
             check_int(getattr(self, name), name, minimum=1)
@@ -266,7 +267,7 @@ def find_stage1_datasets(cfg: OutcomeTrainingConfig) -> list[DemoDataset]:
         if meta["kind"] in STAGE1_KINDS and (cfg.tasks is None or meta["task"] in cfg.tasks):
             chosen.append(DemoDataset(p))
     if not any(ds.kind == "action_free" for ds in chosen):
-        raise ValueError(
+        raise InputError(
             f"No action-free dataset found in {cfg.data}"
             + (f" for tasks {cfg.tasks}" if cfg.tasks else "")
             + ": generate some with `torchrl-core generate`."

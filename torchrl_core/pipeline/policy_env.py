@@ -37,6 +37,7 @@ from torchrl.modules.tensordict_module.actors import MultiStepActorWrapper
 
 from torchrl_core.data.generation import SEED_OFFSETS
 from torchrl_core.envs import make_metaworld_env
+from torchrl_core.errors import InputError
 from torchrl_core.modules import GoalConditionedChunkPolicy
 from torchrl_core.policies.config import PolicyConfig
 from torchrl_core.transforms import OutcomeEmbeddingTransform
@@ -148,15 +149,15 @@ def make_policy_env(
         >>> env.close()
     """
     if cfg.needs_z_t and (encoder is None or encoder_obs_key is None):
-        raise ValueError(
+        raise InputError(
             f"goal method {cfg.goal!r} reads z_t: pass the outcome encoder and its encoder_obs_key."
         )
     if cfg.goal_source is not None and goal_transform is None:
-        raise ValueError(
+        raise InputError(
             f"goal method {cfg.goal!r} reads z_goal ({cfg.goal_source}): pass a goal_transform."
         )
     if not isinstance(num_envs, int) or num_envs < 1:
-        raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}.")
+        raise InputError(f"num_envs must be a positive integer, got {num_envs!r}.")
     modes = policy_env_obs_modes(cfg, encoder_obs_key)
     if device is not None:
         # TorchRL's split for simulators that run on the CPU: CPU sub-envs, and a batched env on
@@ -264,7 +265,7 @@ def make_chunk_actor(
         8
     """
     if n_obs_steps - 1 + n_action_steps > policy.actor.horizon:
-        raise ValueError(
+        raise InputError(
             f"the policy's chunks have {policy.actor.horizon} actions; executing {n_action_steps} "
             f"from index {n_obs_steps - 1} needs {n_obs_steps - 1 + n_action_steps}."
         )

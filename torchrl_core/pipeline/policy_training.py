@@ -31,6 +31,7 @@ from torchrl_core._validation import check_int, check_number
 from torchrl_core.data import ChunkWindowBuffer, DemoDataset
 from torchrl_core.data.dataset import find_demo_datasets, read_metadata
 from torchrl_core.data.generation import SEED_OFFSETS
+from torchrl_core.errors import InputError, InputFileNotFoundError, UnknownKeyError
 from torchrl_core.modules import (
     GoalConditionedChunkPolicy,
     ObsActionNormalizer,
@@ -145,7 +146,7 @@ class PolicyTrainingConfig:
         ...                      policy=PolicyConfig(goal="core"))
         Traceback (most recent call last):
         ...
-        ValueError: goal method 'core' needs the Stage-I encoder: pass encoder= (CLI --encoder runs/encoder/encoder.pt).
+        torchrl_core.errors.InputError: goal method 'core' needs the Stage-I encoder: pass encoder= (CLI --encoder runs/encoder/encoder.pt).
     """
 
     data: list[str]
@@ -194,19 +195,19 @@ class PolicyTrainingConfig:
         check_number(self.weight_decay, "weight_decay", minimum=0.0)
         check_number(self.ema_power, "ema_power", positive=True)
         if not 0.0 <= check_number(self.ema_max_decay, "ema_max_decay") < 1.0:
-            raise ValueError(f"ema_max_decay must be in [0, 1), got {self.ema_max_decay}.")
+            raise InputError(f"ema_max_decay must be in [0, 1), got {self.ema_max_decay}.")
         if self.max_minutes is not None:
             check_number(self.max_minutes, "max_minutes", positive=True)
         if self.max_demos is not None:
             check_int(self.max_demos, "max_demos", minimum=1)
         source = self.policy.goal_source
         if (self.policy.needs_z_t or source == "prototype") and not self.encoder:
-            raise ValueError(
+            raise InputError(
                 f"goal method {self.policy.goal!r} needs the Stage-I encoder: pass encoder= "
                 "(CLI --encoder runs/encoder/encoder.pt)."
             )
         if source == "prototype" and not self.prototypes:
-            raise ValueError(
+            raise InputError(
                 f"goal method {self.policy.goal!r} needs goal prototypes: pass prototypes= "
                 "(CLI --prototypes runs/prototypes.pt, from `torchrl-core build-prototypes`)."
             )
@@ -286,7 +287,7 @@ class PolicyBundle:
         >>> bundle.make_env("reach")
         Traceback (most recent call last):
         ...
-        ValueError: this policy was trained on ['drawer-open-v3'], not on 'reach-v3'.
+        torchrl_core.errors.InputError: this policy was trained on ['drawer-open-v3'], not on 'reach-v3'.
     """
 
     policy: GoalConditionedChunkPolicy
@@ -314,7 +315,7 @@ class PolicyBundle:
         """
         task = resolve_task_name(task)
         if task not in self.tasks:
-            raise ValueError(f"this policy was trained on {self.tasks}, not on {task!r}.")
+            raise InputError(f"this policy was trained on {self.tasks}, not on {task!r}.")
         kwargs.setdefault("device", _env_device(self.device))
         # the demos' view (crop box, goal marker, camera...), unless the caller overrides it
         for key, value in self.meta.get("observation", {}).items():
@@ -390,7 +391,7 @@ def _find_robot_datasets(cfg: PolicyTrainingConfig) -> dict[str, list[DemoDatase
             by_task.setdefault(meta["task"], []).append(DemoDataset(p))
     missing = [t for t in (cfg.tasks or []) if t not in by_task]
     if not by_task or missing:
-        raise ValueError(
+        raise InputError(
             f"No robot-demo dataset found in {cfg.data} for "
             f"{missing or cfg.tasks or 'any task'}: generate some with `torchrl-core generate`."
         )
@@ -423,7 +424,7 @@ def _dataset_observation(by_task: dict[str, list[DemoDataset]]) -> dict[str, Any
                 differ = sorted(
                     k for k in set(found) | set(settings) if found.get(k) != settings.get(k)
                 )
-                raise ValueError(
+                raise InputError(
                     f"the robot datasets {first} and {ds.root} were rendered with different "
                     f"observation settings ({', '.join(differ)}): train on datasets of one view."
                 )
@@ -440,7 +441,7 @@ def _task_frames(datasets: list[DemoDataset], cfg: PolicyTrainingConfig) -> Tens
         if key in frames.keys(True):
             cloud = frames.get(key)
             if cloud.shape[-2] < pc:
-                raise ValueError(
+                raise InputError(
                     f"the datasets store {cloud.shape[-2]}-point clouds; the policy asks for "
                     f"num_points={pc}."
                 )
@@ -473,7 +474,7 @@ def _goal_table(
     bank = GoalPrototypeBank.load(cfg.prototypes, encoder=encoder)
     missing = [t for t in tasks if t not in bank]
     if missing:
-        raise ValueError(
+        raise InputError(
             f"the prototype bank {cfg.prototypes} has no prototype for {missing} "
             f"(it has {list(bank.tasks)}): run `torchrl-core build-prototypes` for them."
         )
@@ -525,7 +526,7 @@ def _prepare_frames(
         frames.set("episode_uid", task_id(task) * 1_000_000 + frames["episode"].long())
         if cfg.policy.needs_z_t:
             if encoder_obs_key not in frames.keys():
-                raise KeyError(
+                raise UnknownKeyError(
                     f"the encoder reads {encoder_obs_key!r}, which the {task} robot demos lack "
                     f"(they have {sorted(map(str, frames.keys()))})."
                 )
@@ -611,20 +612,20 @@ def load_policy(path: str | Path, map_location: Any = "cpu") -> PolicyBundle:
         >>> load_policy("/nonexistent/policy.pt")
         Traceback (most recent call last):
         ...
-        FileNotFoundError: no policy file at '/nonexistent/policy.pt'.
+        torchrl_core.errors.InputFileNotFoundError: no policy file at '/nonexistent/policy.pt'.
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"no policy file at {str(path)!r}.")
+        raise InputFileNotFoundError(f"no policy file at {str(path)!r}.")
     fix = "Delete it and train it again (`torchrl-core train-policy`)."
     state = load_torch_file(  # checksum verified before unpickling
         path, what="policy file", fix=fix, map_location=map_location, weights_only=False
     )
     if not isinstance(state, dict) or state.get("format") != POLICY_FORMAT:
-        raise ValueError(f"{path} is not a torchrl_core policy file (format {POLICY_FORMAT!r}).")
+        raise InputError(f"{path} is not a torchrl_core policy file (format {POLICY_FORMAT!r}).")
     version = state.get("format_version")
     if version != POLICY_FORMAT_VERSION:
-        raise ValueError(
+        raise InputError(
             f"{path} has policy format version {version}; this torchrl_core reads version "
             f"{POLICY_FORMAT_VERSION} only. {fix}"
         )
@@ -753,7 +754,7 @@ def _load_policy_data(cfg: PolicyTrainingConfig, device: torch.device) -> _Polic
     if encoder is not None:
         encoder.to(device)  # z_t is cached on the device (OutcomeEmbeddingTransform follows it)
         if enc_cfg.embed_dim != pcfg.goal_dim:
-            raise ValueError(
+            raise InputError(
                 f"the encoder's embed_dim is {enc_cfg.embed_dim} but the policy's goal_dim is "
                 f"{pcfg.goal_dim}: set policy goal_dim={enc_cfg.embed_dim}."
             )

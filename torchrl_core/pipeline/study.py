@@ -50,6 +50,7 @@ from torchrl_core.data import (
 )
 from torchrl_core.data.demonstrators import DEMONSTRATORS
 from torchrl_core.envs import TABLE_CROP_BOX, WORKSPACE_CROP_BOX
+from torchrl_core.errors import InputError, InputFileNotFoundError, RunError
 from torchrl_core.modules import load_outcome_encoder, save_outcome_encoder
 from torchrl_core.pipeline._device import check_device_name, resolve_device
 from torchrl_core.pipeline.config_files import apply_overrides, parse_config_text
@@ -124,7 +125,7 @@ def _check_extra_sources(value: Any, where: str) -> None:
         "'remove_robot': bool}"
     )
     if not isinstance(value, list):
-        raise ValueError(f"{where}: action_free_extra must be {accepted}, got {value!r}.")
+        raise InputError(f"{where}: action_free_extra must be {accepted}, got {value!r}.")
     for src in value:
         bad = not isinstance(src, dict) or set(src) - _EXTRA_SOURCE_KEYS or "count" not in src
         if not bad:
@@ -133,7 +134,7 @@ def _check_extra_sources(value: Any, where: str) -> None:
             bad |= src.get("demonstrator", "expert") not in DEMONSTRATORS
             bad |= not isinstance(src.get("remove_robot", False), bool)
         if bad:
-            raise ValueError(f"{where}: action_free_extra must be {accepted}, got entry {src!r}.")
+            raise InputError(f"{where}: action_free_extra must be {accepted}, got entry {src!r}.")
 
 
 def parse_method(method: str) -> tuple[str, str]:
@@ -146,7 +147,7 @@ def parse_method(method: str) -> tuple[str, str]:
     backbone, _, goal = method.partition("+")
     goal = goal or "none"
     if backbone not in BACKBONE_NAMES or goal not in GOAL_METHODS:
-        raise ValueError(
+        raise InputError(
             f"unknown method {method!r}: expected <backbone>[+<goal>] with backbone in "
             f"{list(BACKBONE_NAMES)} and goal in {list(GOAL_METHODS)} (e.g. 'dp3+core')."
         )
@@ -253,7 +254,7 @@ class StudyConfig:
         >>> StudyConfig(name="typo", tasks=["reach"], methods=["dp3+cor"])  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        ValueError: unknown method 'dp3+cor': expected <backbone>[+<goal>] with backbone in ['dp3', 'mp1'] and goal in [...] (e.g. 'dp3+core').
+        torchrl_core.errors.InputError: unknown method 'dp3+cor': expected <backbone>[+<goal>] with backbone in ['dp3', 'mp1'] and goal in [...] (e.g. 'dp3+core').
     """
 
     name: str
@@ -289,11 +290,11 @@ class StudyConfig:
             tasks += list(group) if group else [resolve_task_name(name)]
         self.tasks = list(dict.fromkeys(tasks))
         if not self.tasks or not self.methods or not self.seeds:
-            raise ValueError("a study needs at least one task, one method and one seed.")
+            raise InputError("a study needs at least one task, one method and one seed.")
         for method in self.methods:
             parse_method(method)
         if self.obs not in ("state", "point_cloud"):
-            raise ValueError(
+            raise InputError(
                 f"unknown obs {self.obs!r}; accepted values: ['state', 'point_cloud']."
             )
         self.settings = [
@@ -302,33 +303,33 @@ class StudyConfig:
         for s in self.settings:
             extra = set(s.methods or []) - set(self.methods)
             if extra:
-                raise ValueError(
+                raise InputError(
                     f"setting {s.name!r} lists methods {sorted(extra)} that are not in the "
                     f"study's methods {self.methods}."
                 )
         names = [s.name for s in self.settings]
         if len(set(names)) != len(names):
-            raise ValueError(f"setting names must be unique, got {names}.")
+            raise InputError(f"setting names must be unique, got {names}.")
         accepted = sorted([*_DEMO_DEFAULTS, *_DEMO_OPTIONAL])
         unknown = set(self.demos) - set(accepted)
         for s in self.settings:
             unknown |= set(s.demos) - set(accepted)
         if unknown:
-            raise ValueError(f"unknown demo setting(s) {sorted(unknown)}; accepted: {accepted}.")
+            raise InputError(f"unknown demo setting(s) {sorted(unknown)}; accepted: {accepted}.")
         for where, demos in [("demos", self.demos)] + [
             (f"setting {s.name!r}", s.demos) for s in self.settings
         ]:
             if "action_free_extra" in demos:
                 _check_extra_sources(demos["action_free_extra"], where)
             if "crop" in demos and demos["crop"] not in STUDY_CROPS:
-                raise ValueError(
+                raise InputError(
                     f"{where}: unknown crop {demos['crop']!r}; accepted values: "
                     f"{list(STUDY_CROPS)} (WORKSPACE_CROP_BOX / TABLE_CROP_BOX)."
                 )
             if "goal_visible" in demos and not isinstance(demos["goal_visible"], bool):
-                raise ValueError(f"{where}: goal_visible must be true or false.")
+                raise InputError(f"{where}: goal_visible must be true or false.")
             if "crop" in demos and self.obs != "point_cloud":
-                raise ValueError(
+                raise InputError(
                     f"{where}: crop is a point-cloud setting, and this study's obs is "
                     f"{self.obs!r} (goal_visible is what a state study sets: the goal position "
                     "in state)."
@@ -336,7 +337,7 @@ class StudyConfig:
         self._check_design()
         if self.obs == "point_cloud" and "crop" not in self.demos:
             # no silent default: the crop changed with the point-cloud gate (2026-12-18)
-            raise ValueError(
+            raise InputError(
                 "a point-cloud study must name its crop box in demos.crop: 'workspace' (objects "
                 "and gripper; the library's default since the point-cloud gate) or 'table' (the "
                 "whole table and the robot's base, the crop of the studies measured before it)."
@@ -349,7 +350,7 @@ class StudyConfig:
         if self.task_identity is None:
             self.task_identity = self.multi_task
         if self.task_identity and not self.multi_task:
-            raise ValueError(
+            raise InputError(
                 "task_identity is a multi-task setting: a single-task policy sees one task "
                 "(set multi_task: true, or drop task_identity)."
             )
@@ -357,7 +358,7 @@ class StudyConfig:
             policy = dict(s.stage3.get("policy", {}))
             for key in ("task_identity", "multi_task"):
                 if key in policy or key in s.stage3:
-                    raise ValueError(
+                    raise InputError(
                         f"setting {s.name!r} sets {key}: single- vs multi-task cells and the "
                         "task identity are the study's, the same for all its cells, so that "
                         "its rows compare like with like."
@@ -367,13 +368,13 @@ class StudyConfig:
         ]:
             state_dim = stage3.get("policy", {}).get("state_dim")
             if state_dim is not None:
-                raise ValueError(
+                raise InputError(
                     f"{where} sets policy.state_dim={state_dim}: the study derives it from "
                     "demos.goal_visible (18, or 21 with the goal position), so that the goal "
                     "setting and the observation agree."
                 )
         if self.paired_statistics and len(self.seeds) < 2:
-            raise ValueError(
+            raise InputError(
                 f"paired_statistics needs >= 2 seeds (the seed-to-seed variance is what its "
                 f"intervals and power estimate read), got seeds {self.seeds}."
             )
@@ -398,7 +399,7 @@ def load_study_config(name_or_path: str | Path, overrides: Sequence[str] = ()) -
     elif path.is_file():
         source, text = str(path), path.read_text()
     else:
-        raise FileNotFoundError(
+        raise InputFileNotFoundError(
             f"no study config {str(name_or_path)!r}: give a TOML (or JSON) file or one of "
             f"{list(SHIPPED_STUDIES)}."
         )
@@ -407,7 +408,7 @@ def load_study_config(name_or_path: str | Path, overrides: Sequence[str] = ()) -
     try:
         return StudyConfig(**data)
     except TypeError as err:
-        raise ValueError(f"bad study config {name_or_path}: {err}") from err
+        raise InputError(f"bad study config {name_or_path}: {err}") from err
 
 
 def _key(*parts: Any) -> str:
@@ -679,7 +680,7 @@ class _Runner:
     ) -> list[CellResult]:
         record = _read_cell_result(result_file)
         if record.get("fingerprint") != fingerprint:
-            raise ValueError(
+            raise InputError(
                 f"{result_file} holds a result made with other settings than study "
                 f"{self.cfg.name!r} asks for in cell {cell.folder}; run this study in another "
                 "folder (--out)."
@@ -871,7 +872,7 @@ def run_study(
         saved = {k: v for k, v in saved.items() if k not in placement}
         same = {k: v for k, v in json.loads(json.dumps(wanted)).items() if k not in placement}
         if saved != same:
-            raise ValueError(
+            raise InputError(
                 f"{out} holds a study named {cfg.name!r} with another config; use another "
                 "folder (or delete it)."
             )
@@ -882,7 +883,7 @@ def run_study(
     if only_methods is not None:
         unknown = set(only_methods) - set(cfg.methods)
         if unknown:
-            raise ValueError(f"methods {sorted(unknown)} are not in the study's {cfg.methods}.")
+            raise InputError(f"methods {sorted(unknown)} are not in the study's {cfg.methods}.")
         cells = [c for c in cells if c.method in only_methods]
     todo = cells if max_cells is None else cells[:max_cells]
     if finished_only:
@@ -990,7 +991,7 @@ def _run_cells_as_jobs(
         except Exception as err:  # every job is waited for; the failures are reported together
             failed.append(f"{cell.folder}: {type(err).__name__}: {err}")
     if failed:
-        raise RuntimeError(
+        raise RunError(
             f"{len(failed)} of {len(todo)} cells failed (the finished ones are kept; a rerun "
             "submits only the others): " + "; ".join(failed)
         )

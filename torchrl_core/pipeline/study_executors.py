@@ -15,6 +15,8 @@ import multiprocessing
 from pathlib import Path
 from typing import Any
 
+from torchrl_core.errors import InputError, MissingDependencyError, RunError
+
 __all__ = ["EXECUTOR_KINDS", "make_study_executor"]
 
 #: the names :func:`make_study_executor` accepts.
@@ -50,10 +52,10 @@ def make_study_executor(kind: str, folder: str | Path | None = None, **parameter
         >>> make_study_executor("cloud")
         Traceback (most recent call last):
         ...
-        ValueError: unknown executor 'cloud'; accepted values: 'processes', 'local', 'debug', 'slurm'.
+        torchrl_core.errors.InputError: unknown executor 'cloud'; accepted values: 'processes', 'local', 'debug', 'slurm'.
     """
     if kind not in EXECUTOR_KINDS:
-        raise ValueError(
+        raise InputError(
             f"unknown executor {kind!r}; accepted values: "
             + ", ".join(repr(k) for k in EXECUTOR_KINDS)
             + "."
@@ -61,7 +63,7 @@ def make_study_executor(kind: str, folder: str | Path | None = None, **parameter
     if kind == "processes":
         extra = set(parameters) - {"max_workers"}
         if extra:
-            raise ValueError(f"executor 'processes' takes only max_workers, not {sorted(extra)}.")
+            raise InputError(f"executor 'processes' takes only max_workers, not {sorted(extra)}.")
         # spawned, not forked: a forked torch process with running threads can deadlock
         return concurrent.futures.ProcessPoolExecutor(
             max_workers=int(parameters.get("max_workers", 1)),
@@ -70,16 +72,16 @@ def make_study_executor(kind: str, folder: str | Path | None = None, **parameter
     try:
         import submitit
     except ImportError as err:
-        raise ImportError(
+        raise MissingDependencyError(
             f"executor {kind!r} needs submitit, which is not installed: "
             'pip install "torchrl-core[cluster]" (or pip install submitit).'
         ) from err
     if folder is None:
-        raise ValueError(f"executor {kind!r} needs a folder for submitit's job files and logs.")
+        raise InputError(f"executor {kind!r} needs a folder for submitit's job files and logs.")
     try:
         executor = submitit.AutoExecutor(folder=str(folder), cluster=kind)
     except RuntimeError as err:  # submitit's Slurm executor looks for srun at once
-        raise RuntimeError(
+        raise RunError(
             f"executor {kind!r}: no Slurm here ({err}); submit from a Slurm login node, or use "
             "executor 'local' to try the same jobs on this machine."
         ) from err
@@ -87,5 +89,5 @@ def make_study_executor(kind: str, folder: str | Path | None = None, **parameter
     try:
         executor.update_parameters(**parameters)
     except (NameError, AssertionError, ValueError) as err:
-        raise ValueError(f"bad parameters for submitit's {kind!r} executor: {err}") from err
+        raise InputError(f"bad parameters for submitit's {kind!r} executor: {err}") from err
     return executor

@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy.stats import norm, trim_mean
 
+from torchrl_core.errors import InputError
 from torchrl_core.tasks import resolve_task_name
 
 if TYPE_CHECKING:
@@ -90,12 +91,12 @@ def score_matrix(
         elif cell.method == method:
             table[(cell.seed, cell.task)] = cell.final_rate
     if not table:
-        raise ValueError(f"no cell of method {method!r}.")
+        raise InputError(f"no cell of method {method!r}.")
     tasks = sorted({t for _, t in table}) if tasks is None else list(tasks)
     seeds = sorted({s for s, _ in table}) if seeds is None else list(seeds)
     missing = [(s, t) for s in seeds for t in tasks if (s, t) not in table]
     if missing:
-        raise ValueError(
+        raise InputError(
             f"method {method!r} lacks {len(missing)} (seed, task) cell(s) of the grid, e.g. "
             f"{missing[:3]}: paired statistics need every seed of every task."
         )
@@ -107,11 +108,11 @@ def _check_scores(*scores: np.ndarray) -> list[np.ndarray]:
     out = [np.asarray(s, dtype=float) for s in scores]
     for s in out:
         if s.ndim != 2 or s.size == 0:
-            raise ValueError(f"scores must be a non-empty [seeds, tasks] array, got {s.shape}.")
+            raise InputError(f"scores must be a non-empty [seeds, tasks] array, got {s.shape}.")
         if not np.isfinite(s).all():
-            raise ValueError("scores must be finite.")
+            raise InputError("scores must be finite.")
     if any(s.shape[1] != out[0].shape[1] for s in out):
-        raise ValueError(f"scores must share their tasks (columns), got {[s.shape for s in out]}.")
+        raise InputError(f"scores must share their tasks (columns), got {[s.shape for s in out]}.")
     return out
 
 
@@ -147,12 +148,12 @@ def stratified_bootstrap_interval(
     """
     arrays = _check_scores(*scores)
     if len({a.shape for a in arrays}) != 1:
-        raise ValueError(
+        raise InputError(
             f"a stratified bootstrap over several arrays pairs them by seed: they need one "
             f"shape, got {[a.shape for a in arrays]}."
         )
     if reps < 1 or not 0 < level < 1:
-        raise ValueError(f"reps must be >= 1 and level in (0, 1), got {reps}, {level}.")
+        raise InputError(f"reps must be >= 1 and level in (0, 1), got {reps}, {level}.")
     n_seeds, n_tasks = arrays[0].shape
     rng = np.random.default_rng(seed)
     cols = np.arange(n_tasks)
@@ -208,7 +209,7 @@ def paired_comparison(
     """
     a, b = _check_scores(a, b)
     if a.shape != b.shape:
-        raise ValueError(f"paired scores need one shape, got {a.shape} and {b.shape}.")
+        raise InputError(f"paired scores need one shape, got {a.shape} and {b.shape}.")
     diff = b - a
     out: dict[str, Any] = {
         "mean_difference": float(diff.mean()),
@@ -274,12 +275,12 @@ def power_estimate(
     """
     a, b = _check_scores(a, b)
     if a.shape != b.shape or a.shape[0] < 2:
-        raise ValueError(
+        raise InputError(
             f"a power estimate needs paired scores of one shape with >= 2 seeds (the seed "
             f"variance), got {a.shape} and {b.shape}."
         )
     if episodes < 1 or delta <= 0:
-        raise ValueError(f"episodes must be >= 1 and delta > 0, got {episodes}, {delta}.")
+        raise InputError(f"episodes must be >= 1 and delta > 0, got {episodes}, {delta}.")
     diff = b - a
     var_total = diff.var(axis=0, ddof=1)  # per task, over seeds
     pa, pb = a.mean(axis=0), b.mean(axis=0)
@@ -388,11 +389,11 @@ def select_band_tasks(
         ['b', 'c', 'd']
     """
     if not 0 <= low < high <= 1 or min_tasks < 1:
-        raise ValueError(
+        raise InputError(
             f"need 0 <= low < high <= 1 and min_tasks >= 1, got {low}, {high}, {min_tasks}."
         )
     if len(rates) < min_tasks:
-        raise ValueError(f"{len(rates)} task rate(s) given, fewer than min_tasks={min_tasks}.")
+        raise InputError(f"{len(rates)} task rate(s) given, fewer than min_tasks={min_tasks}.")
     band = [t for t, r in rates.items() if low <= r <= high]
     if len(band) >= min_tasks:
         return band

@@ -37,6 +37,7 @@ from torchrl.record.loggers import Logger, get_logger
 from tqdm.auto import tqdm
 
 from torchrl_core._io import atomic_torch_save, atomic_write_text, load_torch_file
+from torchrl_core.errors import NonFiniteError
 from torchrl_core.pipeline._device import rng_states, set_rng_states, to_cpu
 from torchrl_core.pipeline._finite import MAX_CONSECUTIVE_SKIPS, non_finite_loss_message
 from torchrl_core.pipeline._run_dir import check_resumable, prepare_run_dir
@@ -316,7 +317,7 @@ class _NonFiniteGuard:
         message = non_finite_loss_message(self.what, step, loss.metrics, loss.loss_keys, loss.batch)
         self.in_a_row += 1
         if self.policy == "raise" or self.in_a_row > MAX_CONSECUTIVE_SKIPS:
-            raise FloatingPointError(message)
+            raise NonFiniteError(message)
         self.skipped += 1
         torchrl_logger.warning(f"{message} Update skipped (on_non_finite='skip').")
         return False

@@ -38,6 +38,7 @@ from typing import Any
 from torch import nn
 
 from torchrl_core._validation import check_int
+from torchrl_core.errors import InputError
 from torchrl_core.modules import (
     UNET_PRESETS,
     ChunkObservationEncoder,
@@ -174,7 +175,7 @@ class PolicyConfig:
         >>> PolicyConfig(obs="state", horizon=8)
         Traceback (most recent call last):
         ...
-        ValueError: horizon (8) must cover the executed actions: it needs >= n_obs_steps - 1 + n_action_steps = 9.
+        torchrl_core.errors.InputError: horizon (8) must cover the executed actions: it needs >= n_obs_steps - 1 + n_action_steps = 9.
     """
 
     backbone: str = "dp3"
@@ -207,13 +208,13 @@ class PolicyConfig:
         for name in ("horizon", "n_obs_steps", "n_action_steps", "num_points", "action_dim"):
             check_int(getattr(self, name), name, minimum=1)
         if self.horizon < self.n_obs_steps - 1 + self.n_action_steps:
-            raise ValueError(
+            raise InputError(
                 f"horizon ({self.horizon}) must cover the executed actions: it needs >= "
                 f"n_obs_steps - 1 + n_action_steps = {self.n_obs_steps - 1 + self.n_action_steps}."
             )
         unknown = set(self.overrides) - set(POLICY_PRESETS["cpu"])
         if unknown:
-            raise ValueError(
+            raise InputError(
                 f"unknown model-size override(s) {sorted(unknown)}; accepted: "
                 f"{sorted(POLICY_PRESETS['cpu'])}."
             )
@@ -222,7 +223,7 @@ class PolicyConfig:
             if not sizes or any(
                 isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in sizes
             ):
-                raise ValueError(
+                raise InputError(
                     f"overrides[{name!r}] must be a positive integer or a list of them, got "
                     f"{value!r}."
                 )
@@ -230,7 +231,7 @@ class PolicyConfig:
         if self.dispersive_weight < 0 or (
             self.dispersive_weight and "dispersive_weight" not in backbone.options
         ):
-            raise ValueError(
+            raise InputError(
                 f"dispersive_weight must be >= 0 and is an mp1 option, got "
                 f"{self.dispersive_weight!r} with backbone {self.backbone!r}."
             )
@@ -291,13 +292,13 @@ class PolicyConfig:
         known = {f.name for f in fields(cls)}
         unknown = set(data) - known
         if unknown:
-            raise ValueError(f"unknown PolicyConfig field(s) {sorted(unknown)}.")
+            raise InputError(f"unknown PolicyConfig field(s) {sorted(unknown)}.")
         return cls(**data)
 
 
 def _choice(name: str, value: Any, accepted: tuple[str, ...]) -> None:
     if value not in accepted:
-        raise ValueError(f"unknown {name} {value!r}; accepted values: {list(accepted)}.")
+        raise InputError(f"unknown {name} {value!r}; accepted values: {list(accepted)}.")
 
 
 def build_policy(

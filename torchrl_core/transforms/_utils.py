@@ -8,6 +8,7 @@ from typing import Any
 import torch
 from tensordict import NestedKey, TensorDictBase
 
+from torchrl_core.errors import InputError, InputTypeError
 from torchrl_core.tasks import ALL_TASKS, task_id
 
 __all__: list[str] = []
@@ -60,7 +61,7 @@ def per_entry(value: torch.Tensor, batch_size: torch.Size, what: str, owner: str
         return value.squeeze(-1)
     if value.numel() == 1:
         return value.reshape(()).expand(batch_size)
-    raise ValueError(
+    raise InputError(
         f"{owner}: {what} has shape {tuple(value.shape)}; expected {tuple(batch_size)} (one per "
         f"entry of the tensordict), {(*batch_size, 1)} or a single value."
     )
@@ -72,7 +73,7 @@ def task_table(
     """Sorted ``(task_ids, values)`` of a ``{task: value}`` mapping whose keys are task ids
     (``int``) or Meta-World task names (resolved with :func:`torchrl_core.tasks.task_id`)."""
     if not entries:
-        raise ValueError(f"{owner}: the mapping of tasks is empty.")
+        raise InputError(f"{owner}: the mapping of tasks is empty.")
     resolved: dict[int, Any] = {}
     for key, value in entries.items():
         if isinstance(key, torch.Tensor) and key.numel() == 1:
@@ -82,12 +83,12 @@ def task_table(
         elif isinstance(key, int) and not isinstance(key, bool):
             tid = int(key)
         else:
-            raise TypeError(
+            raise InputTypeError(
                 f"{owner}: task keys must be int task ids or task names, got {key!r} "
                 f"({type(key).__name__})."
             )
         if tid in resolved:
-            raise ValueError(f"{owner}: task id {tid} appears twice (key {key!r}).")
+            raise InputError(f"{owner}: task id {tid} appears twice (key {key!r}).")
         resolved[tid] = value
     ids = sorted(resolved)
     return ids, [resolved[i] for i in ids]

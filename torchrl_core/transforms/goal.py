@@ -12,6 +12,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import Transform
 
 from torchrl_core._validation import check_int, check_nested_key, check_tensor, integer_ids
+from torchrl_core.errors import InputError, InputTypeError, UnknownKeyError
 from torchrl_core.transforms._utils import (
     describe_task_ids,
     missing_key_error,
@@ -76,7 +77,7 @@ class GoalTableTransform(Transform):
         >>> t(TensorDict({"task_id": torch.tensor([7])}, batch_size=[1]))  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        KeyError: 'GoalTableTransform: no goal vector for task id(s) [7]; known tasks: 18 (drawer-open-v3), ...'
+        torchrl_core.errors.UnknownKeyError: GoalTableTransform: no goal vector for task id(s) [7]; known tasks: 18 (drawer-open-v3), ...
 
         Without task ids the table holds one goal for every task, so it must have one row:
 
@@ -86,7 +87,7 @@ class GoalTableTransform(Transform):
         >>> GoalTableTransform(torch.eye(3))
         Traceback (most recent call last):
         ...
-        ValueError: a goal table without task_ids serves every task with its single row, got a [3, 3] table: pass task_ids=[...] (the task id of each of its 3 rows), or a [1, D] table.
+        torchrl_core.errors.InputError: a goal table without task_ids serves every task with its single row, got a [3, 3] table: pass task_ids=[...] (the task id of each of its 3 rows), or a [1, D] table.
     """
 
     def __init__(
@@ -101,9 +102,9 @@ class GoalTableTransform(Transform):
         episode_key: NestedKey = "episode",
     ) -> None:
         if mode not in GOAL_MODES:
-            raise ValueError(f"unknown mode {mode!r}; accepted: {GOAL_MODES}.")
+            raise InputError(f"unknown mode {mode!r}; accepted: {GOAL_MODES}.")
         if isinstance(seed, bool) or not isinstance(seed, int):
-            raise TypeError(f"seed must be an int, got {seed!r}.")
+            raise InputTypeError(f"seed must be an int, got {seed!r}.")
         owner = type(self).__name__
         for name, key in (
             ("out_key", out_key),
@@ -115,26 +116,28 @@ class GoalTableTransform(Transform):
             try:
                 table = torch.as_tensor(table, dtype=torch.float32)
             except (TypeError, ValueError, RuntimeError) as err:
-                raise TypeError(
+                raise InputTypeError(
                     f"{owner}: the goal table must be a [K, D] tensor of floats, got "
                     f"{type(table).__name__} ({err})."
                 ) from None
         table = check_tensor(table, "the goal table", owner=owner).detach()
         if table.is_complex() or table.dtype == torch.bool:
-            raise TypeError(f"{owner}: the goal table must be real numbers, got {table.dtype}.")
+            raise InputTypeError(
+                f"{owner}: the goal table must be real numbers, got {table.dtype}."
+            )
         if table.ndim != 2 or table.shape[0] == 0 or table.shape[1] == 0:
-            raise ValueError(
+            raise InputError(
                 f"the goal table must be [K, D] with K, D > 0, got {tuple(table.shape)}."
             )
         if not torch.isfinite(table).all():
-            raise ValueError("the goal vectors contain NaN or inf.")
+            raise InputError("the goal vectors contain NaN or inf.")
         if task_ids is not None:
             task_ids = _check_task_ids(task_ids, owner)
         if task_ids is not None and len(task_ids) != table.shape[0]:
-            raise ValueError(f"{len(task_ids)} task ids for {table.shape[0]} goal vectors.")
+            raise InputError(f"{len(task_ids)} task ids for {table.shape[0]} goal vectors.")
         if task_ids is None and table.shape[0] != 1:
             k, d = table.shape
-            raise ValueError(
+            raise InputError(
                 "a goal table without task_ids serves every task with its single row, got a "
                 f"[{k}, {d}] table: pass task_ids=[...] (the task id of each of its {k} rows), "
                 "or a [1, D] table."
@@ -177,7 +180,7 @@ class GoalTableTransform(Transform):
             try:
                 task_ids = torch.as_tensor(task_ids)
             except (TypeError, ValueError, RuntimeError):
-                raise TypeError(
+                raise InputTypeError(
                     f"{owner}: task ids must be ints or an integer tensor, got {task_ids!r}; "
                     "map task names with torchrl_core.envs.task_id."
                 ) from None
@@ -189,7 +192,7 @@ class GoalTableTransform(Transform):
         found = match.any(-1)
         if not bool(found.all()):
             unknown = sorted(set(flat[~found].tolist()))
-            raise KeyError(
+            raise UnknownKeyError(
                 f"{type(self).__name__}: no goal vector for task id(s) {unknown}; known tasks: "
                 f"{describe_task_ids(self.known_task_ids)}."
             )
@@ -208,7 +211,7 @@ class GoalTableTransform(Transform):
             if self.task_ids.numel() == 1:
                 return self.table[0].expand(*batch, self.embed_dim).clone()
             err = missing_key_error(type(self).__name__, self.task_id_key, tensordict)
-            raise KeyError(
+            raise UnknownKeyError(
                 f"{err.args[0]} The goal table holds {self.task_ids.numel()} tasks "
                 f"({describe_task_ids(self.known_task_ids)}): each entry needs its task id. "
                 "Add it to the env, e.g. with TensorDictPrimer(task_id=Unbounded((), "
@@ -236,7 +239,7 @@ class GoalTableTransform(Transform):
             ids = fallback.get(self.episode_key, None)
         if ids is None:
             err = missing_key_error(type(self).__name__, self.episode_key, tensordict)
-            raise KeyError(
+            raise UnknownKeyError(
                 f"{err.args[0]} mode='random' outside an env draws one goal per episode and "
                 "needs the episode id of each entry: pass episode_key=... (e.g. 'episode' for "
                 "torchrl_core datasets, ('collector', 'traj_ids') for collector data)."
@@ -352,25 +355,25 @@ def _check_task_ids(task_ids: Any, owner: str) -> list[int]:
     if isinstance(task_ids, torch.Tensor):
         task_ids = integer_ids(task_ids, "task_ids", owner=owner).reshape(-1).tolist()
     if isinstance(task_ids, (str, bytes)) or not hasattr(task_ids, "__len__"):
-        raise TypeError(
+        raise InputTypeError(
             f"{owner}: task_ids must be a sequence of int task ids, got {task_ids!r}; map task "
             "names with torchrl_core.envs.task_id."
         )
     ids = [check_int(i, "each of task_ids", owner=owner) for i in task_ids]
     if len(set(ids)) != len(ids):
         dup = sorted({i for i in ids if ids.count(i) > 1})
-        raise ValueError(f"{owner}: task_ids must be distinct, got {dup} more than once.")
+        raise InputError(f"{owner}: task_ids must be distinct, got {dup} more than once.")
     return ids
 
 
 def _as_vector(value: Any, what: str) -> torch.Tensor:
     if not isinstance(value, torch.Tensor):
-        raise TypeError(f"{what} must be a torch.Tensor, got {type(value).__name__}.")
+        raise InputTypeError(f"{what} must be a torch.Tensor, got {type(value).__name__}.")
     check_tensor(value, what)
     if value.is_complex():
-        raise TypeError(f"{what} must hold real numbers, got {value.dtype}.")
+        raise InputTypeError(f"{what} must hold real numbers, got {value.dtype}.")
     if value.ndim != 1 or value.numel() == 0:
-        raise ValueError(f"{what} must be one vector [D], got shape {tuple(value.shape)}.")
+        raise InputError(f"{what} must be one vector [D], got shape {tuple(value.shape)}.")
     return value.detach().to("cpu", torch.float32)
 
 
@@ -472,10 +475,10 @@ class GoalPrototypeTransform(GoalTableTransform):
             ]
             dims = {v.numel() for v in vectors}
             if len(dims) != 1:
-                raise ValueError(f"the prototypes have different sizes: {sorted(dims)}.")
+                raise InputError(f"the prototypes have different sizes: {sorted(dims)}.")
             table = torch.stack(vectors)
         else:
-            raise TypeError(
+            raise InputTypeError(
                 "prototypes must be a Tensor [D], a dict {task_id: Tensor[D]} or an object with a "
                 f"by_task_id() method, got {type(prototypes).__name__}."
             )

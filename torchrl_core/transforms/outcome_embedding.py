@@ -16,6 +16,7 @@ from torchrl_core._validation import (
     check_tensor,
     run_encoder,
 )
+from torchrl_core.errors import InputError, InputTypeError, UnknownKeyError
 from torchrl_core.transforms._utils import missing_key_error, module_device_dtype
 
 __all__ = ["OutcomeEmbeddingTransform"]
@@ -116,7 +117,7 @@ class OutcomeEmbeddingTransform(Transform):
         owner = type(self).__name__
         for name, keys in (("in_keys", in_keys), ("out_keys", out_keys)):
             if not isinstance(keys, (str, Sequence)):
-                raise TypeError(
+                raise InputTypeError(
                     f"{owner}: {name} must be a key or a sequence of keys, got {keys!r}."
                 )
         in_keys = [in_keys] if isinstance(in_keys, str) else list(in_keys)
@@ -124,32 +125,34 @@ class OutcomeEmbeddingTransform(Transform):
         for key in (*in_keys, *out_keys):
             check_nested_key(key, "each of in_keys and out_keys", owner=owner)
         if not in_keys:
-            raise ValueError("OutcomeEmbeddingTransform needs at least one in_key.")
+            raise InputError("OutcomeEmbeddingTransform needs at least one in_key.")
         if len(in_keys) != len(out_keys):
-            raise ValueError(
+            raise InputError(
                 f"in_keys and out_keys must have the same length, got {in_keys} and {out_keys}."
             )
         if not isinstance(encoder, nn.Module):
-            raise TypeError(f"encoder must be a torch.nn.Module, got {type(encoder).__name__}.")
+            raise InputTypeError(
+                f"encoder must be a torch.nn.Module, got {type(encoder).__name__}."
+            )
         check_module_has_data(encoder, "the encoder", owner=owner)
         encoder_dim = getattr(encoder, "embed_dim", None)
         if embed_dim is None:
             if encoder_dim is None:
-                raise ValueError(
+                raise InputError(
                     "embed_dim was not given and the encoder has no `embed_dim` attribute; pass "
                     "embed_dim=D (the size of the encoder's output)."
                 )
             embed_dim = encoder_dim
         if isinstance(embed_dim, bool) or not isinstance(embed_dim, int) or embed_dim <= 0:
-            raise ValueError(f"embed_dim must be a positive int, got {embed_dim!r}.")
+            raise InputError(f"embed_dim must be a positive int, got {embed_dim!r}.")
         if encoder_dim is not None and int(encoder_dim) != embed_dim:
-            raise ValueError(
+            raise InputError(
                 f"embed_dim={embed_dim} disagrees with the encoder's embed_dim={encoder_dim}."
             )
         if batch_chunk is not None and (
             isinstance(batch_chunk, bool) or not isinstance(batch_chunk, int) or batch_chunk <= 0
         ):
-            raise ValueError(f"batch_chunk must be a positive int or None, got {batch_chunk!r}.")
+            raise InputError(f"batch_chunk must be a positive int or None, got {batch_chunk!r}.")
         super().__init__(in_keys=in_keys, out_keys=out_keys)
         encoder.eval()
         encoder.requires_grad_(False)
@@ -190,7 +193,7 @@ class OutcomeEmbeddingTransform(Transform):
 
     def _check_output(self, z: torch.Tensor, n: int, obs_shape: torch.Size) -> None:
         if z.ndim != 2 or z.shape[0] != n or z.shape[-1] != self.embed_dim:
-            raise ValueError(
+            raise InputError(
                 f"the encoder returned shape {tuple(z.shape)} for {n} observations of shape "
                 f"{tuple(obs_shape)}; expected ({n}, {self.embed_dim}) (embed_dim="
                 f"{self.embed_dim}, the size registered in the observation spec)."
@@ -208,7 +211,7 @@ class OutcomeEmbeddingTransform(Transform):
             owner = type(self).__name__
             check_tensor(value, repr(in_key), owner=owner)
             if value.is_complex():
-                raise TypeError(
+                raise InputTypeError(
                     f"{owner}: {in_key!r} has the complex dtype {value.dtype}; the encoder reads "
                     "real observations."
                 )
@@ -249,7 +252,7 @@ class OutcomeEmbeddingTransform(Transform):
         for in_key, out_key in zip(self.in_keys, self.out_keys, strict=True):
             if in_key not in observation_spec.keys(True, True):
                 keys = sorted(repr(k) for k in observation_spec.keys(True, True))
-                raise KeyError(
+                raise UnknownKeyError(
                     f"{type(self).__name__}: key {in_key!r} is not in the observation spec; "
                     f"available keys: {', '.join(keys)}."
                 )
@@ -269,7 +272,7 @@ class OutcomeEmbeddingTransform(Transform):
             with torch.no_grad():
                 z = self._run_encoder(probe)
         except Exception as err:  # a shape mismatch inside the encoder, typically
-            raise ValueError(
+            raise InputError(
                 f"{type(self).__name__}: the encoder cannot read {in_key!r} observations of shape "
                 f"{tuple(obs_shape)} ({err})"
             ) from err

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from torchrl_core._io import atomic_write_bytes
+from torchrl_core.errors import InputError
 from torchrl_core.pipeline.results.records import (
     DIFFICULTY_GROUPS,
     CellResult,
@@ -59,7 +60,7 @@ def plot_training_curves(
 
     cell_list = [_as_cell(c) for c in cells]
     if not cell_list:
-        raise ValueError("plot_training_curves needs at least one cell, got none")
+        raise InputError("plot_training_curves needs at least one cell, got none")
     methods: list[str] = []
     for cell in cell_list:
         if cell.method not in methods:
@@ -254,7 +255,7 @@ def plot_success_sweep(
         >>> plot_success_sweep({}, folder / "t.png", xlabel="x")
         Traceback (most recent call last):
         ...
-        ValueError: plot_success_sweep needs at least one series with a point, got none
+        torchrl_core.errors.InputError: plot_success_sweep needs at least one series with a point, got none
         >>> shutil.rmtree(folder)
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -262,7 +263,7 @@ def plot_success_sweep(
 
     lines = {m: sorted(points) for m, points in series.items() if points}
     if not lines:
-        raise ValueError("plot_success_sweep needs at least one series with a point, got none")
+        raise InputError("plot_success_sweep needs at least one series with a point, got none")
     fig = Figure(figsize=(5.0, 3.4))
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)

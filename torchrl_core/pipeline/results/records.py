@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from torchrl_core._validation import check_int
+from torchrl_core.errors import InputError, InputTypeError
 from torchrl_core.tasks import ALL_TASKS, resolve_task_name, task_group
 
 __all__ = ["CellResult", "DIFFICULTY_GROUPS", "PROTOCOLS", "read_results"]
@@ -52,13 +53,13 @@ _FINAL_KEYS = ("successes", "episodes")
 
 def _check_keys(obj: Any, accepted: Sequence[str], where: str) -> None:
     if not isinstance(obj, Mapping):
-        raise TypeError(
+        raise InputTypeError(
             f"{where} must be a dict with keys {list(accepted)}, got {type(obj).__name__}"
         )
     missing = [key for key in accepted if key not in obj]
     unknown = [key for key in obj if key not in accepted]
     if missing or unknown:
-        raise ValueError(
+        raise InputError(
             f"{where}: missing keys {missing}, unknown keys {unknown}; "
             f"accepted keys are exactly {list(accepted)}"
         )
@@ -68,7 +69,7 @@ def _check_counts(obj: Mapping[str, Any], where: str) -> tuple[int, int]:
     episodes = check_int(obj["episodes"], f"{where}.episodes", minimum=1)
     successes = check_int(obj["successes"], f"{where}.successes", minimum=0)
     if successes > episodes:
-        raise ValueError(f"{where}.successes must be in [0, episodes={episodes}], got {successes}")
+        raise InputError(f"{where}.successes must be in [0, episodes={episodes}], got {successes}")
     return successes, episodes
 
 
@@ -112,13 +113,13 @@ class CellResult:
         # cannot change a validated record.
         object.__setattr__(self, "task", resolve_task_name(self.task))
         if not isinstance(self.method, str) or not self.method.strip():
-            raise ValueError(f"method must be a non-empty string, got {self.method!r}")
+            raise InputError(f"method must be a non-empty string, got {self.method!r}")
         object.__setattr__(self, "method", self.method.strip())
         check_int(self.seed, "seed")
         if isinstance(self.evaluations, (str, bytes, Mapping)) or not isinstance(
             self.evaluations, Iterable
         ):
-            raise TypeError(
+            raise InputTypeError(
                 "evaluations must be a list of {'step', 'successes', 'episodes'} dicts, got "
                 f"{type(self.evaluations).__name__}"
             )
@@ -133,7 +134,7 @@ class CellResult:
         steps = [ev["step"] for ev in evaluations]
         duplicated = sorted({s for s in steps if steps.count(s) > 1})
         if duplicated:
-            raise ValueError(f"evaluations: each step must appear once, repeated: {duplicated}")
+            raise InputError(f"evaluations: each step must appear once, repeated: {duplicated}")
         object.__setattr__(self, "evaluations", tuple(evaluations))
         _check_keys(self.final, _FINAL_KEYS, "final")
         successes, episodes = _check_counts(self.final, "final")
@@ -204,10 +205,10 @@ def read_results(path: str | os.PathLike) -> tuple[list[CellResult], dict[str, A
         >>> read_results(folder / "other.json")  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        ValueError: ...other.json is not a results.json of write_report (needs 'cells', 'summary')
+        torchrl_core.errors.InputError: ...other.json is not a results.json of write_report (needs 'cells', 'summary')
         >>> shutil.rmtree(folder)
     """
     data = json.loads(Path(path).read_text())
     if not isinstance(data, dict) or "cells" not in data or "summary" not in data:
-        raise ValueError(f"{path} is not a results.json of write_report (needs 'cells', 'summary')")
+        raise InputError(f"{path} is not a results.json of write_report (needs 'cells', 'summary')")
     return [CellResult.from_dict(c) for c in data["cells"]], data["summary"]

@@ -13,6 +13,7 @@ from typing import Any
 import torch
 
 from torchrl_core._io import atomic_write_bytes
+from torchrl_core.errors import InputError
 from torchrl_core.pipeline.results.plots import (
     plot_final_success,
     plot_success_sweep,
@@ -129,7 +130,7 @@ def _comparison_pairs(
     for a, b in comparisons:
         for m in (a, b):
             if m not in summary["methods"]:
-                raise ValueError(
+                raise InputError(
                     f"comparison row {m!r} is not in the results; accepted: {summary['methods']}"
                 )
         if (a, b) not in pairs:

@@ -12,6 +12,7 @@ from scipy.stats import norm
 from scipy.stats import t as student_t
 
 from torchrl_core._validation import check_int
+from torchrl_core.errors import InputError
 from torchrl_core.pipeline.results.records import (
     DIFFICULTY_GROUPS,
     CellResult,
@@ -27,11 +28,11 @@ __all__ = ["mean_std", "paired_difference", "summarise", "top_k_mean", "wilson_i
 def _check_rates(rates: Iterable[float], what: str) -> list[float]:
     values = [float(r) for r in rates]
     if not values:
-        raise ValueError(f"{what} needs at least one value, got none")
+        raise InputError(f"{what} needs at least one value, got none")
     bad = [r for r in values if not (0.0 <= r <= 1.0)]
     if bad:
         # A percentage (e.g. 85.0) passed as a rate is the usual mistake.
-        raise ValueError(f"{what}: success rates must be in [0, 1], got {bad[:3]}")
+        raise InputError(f"{what}: success rates must be in [0, 1], got {bad[:3]}")
     return values
 
 
@@ -72,7 +73,7 @@ def mean_std(values: Iterable[float]) -> tuple[float, float]:
     """
     xs = [float(v) for v in values]
     if not xs:
-        raise ValueError("mean_std needs at least one value, got none")
+        raise InputError("mean_std needs at least one value, got none")
     return statistics.fmean(xs), statistics.stdev(xs) if len(xs) > 1 else 0.0
 
 
@@ -95,7 +96,7 @@ def wilson_interval(successes: int, episodes: int, level: float = 0.95) -> tuple
         {"successes": successes, "episodes": episodes}, "wilson_interval"
     )
     if not 0.0 < level < 1.0:
-        raise ValueError(f"level must be in (0, 1), got {level}")
+        raise InputError(f"level must be in (0, 1), got {level}")
     z = float(norm.ppf(0.5 + level / 2.0))
     n, p = episodes, successes / episodes
     denom = 1.0 + z * z / n
@@ -174,7 +175,7 @@ def summarise(
     check_int(k, "k", minimum=1)
     cell_list = [_as_cell(c) for c in cells]
     if not cell_list:
-        raise ValueError("summarise needs at least one cell, got none")
+        raise InputError("summarise needs at least one cell, got none")
     by_key: dict[tuple[str, str], dict[int, CellResult]] = {}
     methods: list[str] = []
     for cell in cell_list:
@@ -182,7 +183,7 @@ def summarise(
             methods.append(cell.method)  # first-appearance order: the caller decides the rows
         seeds = by_key.setdefault((cell.task, cell.method), {})
         if cell.seed in seeds:
-            raise ValueError(
+            raise InputError(
                 f"duplicate cell: task={cell.task!r} method={cell.method!r} seed={cell.seed}"
             )
         seeds[cell.seed] = cell
@@ -278,14 +279,14 @@ def paired_difference(
     """
     for m in (a, b):
         if m not in summary["methods"]:
-            raise ValueError(f"method {m!r} is not in the summary; accepted: {summary['methods']}")
+            raise InputError(f"method {m!r} is not in the summary; accepted: {summary['methods']}")
     per_task = {
         t: entry[b]["final"]["mean"] - entry[a]["final"]["mean"]
         for t, entry in summary["per_task"].items()
         if a in entry and b in entry
     }
     if not per_task:
-        raise ValueError(f"methods {a!r} and {b!r} share no task")
+        raise InputError(f"methods {a!r} and {b!r} share no task")
     diffs = list(per_task.values())
     mean = statistics.fmean(diffs)
     lo = hi = None

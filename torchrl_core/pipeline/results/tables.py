@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from torchrl_core.errors import InputError, InputTypeError
 from torchrl_core.pipeline.results.records import DIFFICULTY_GROUPS, PROTOCOLS
 from torchrl_core.pipeline.results.statistics import paired_difference
 from torchrl_core.tasks import resolve_task_name, task_group
@@ -71,7 +72,7 @@ def _reference_key(key: str) -> str:
     try:
         return resolve_task_name(key)
     except ValueError:
-        raise ValueError(
+        raise InputError(
             f"paper_reference key {key!r} is neither a difficulty group "
             f"({', '.join(DIFFICULTY_GROUPS.values())}), the average ('average' or 'avg') "
             f"nor a Meta-World task name"
@@ -86,7 +87,7 @@ def _normalise_reference(
     out: dict[str, tuple[str, dict[str, str]]] = {}
     for method, values in (paper_reference or {}).items():
         if not isinstance(values, Mapping):
-            raise TypeError(
+            raise InputTypeError(
                 f"paper_reference[{method!r}] must be a dict {{group_or_task: percent}}, "
                 f"got {type(values).__name__}"
             )
@@ -96,12 +97,12 @@ def _normalise_reference(
             if len(pair) not in (1, 2) or not all(
                 isinstance(v, (int, float)) and not isinstance(v, bool) for v in pair
             ):
-                raise TypeError(
+                raise InputTypeError(
                     f"paper_reference[{method!r}][{key!r}] must be a percentage or a "
                     f"(mean, std) pair of percentages, got {value!r}"
                 )
             if not 0.0 <= pair[0] <= 100.0:
-                raise ValueError(
+                raise InputError(
                     f"paper_reference[{method!r}][{key!r}] must be a percentage in [0, 100], "
                     f"got {pair[0]}"
                 )
@@ -113,7 +114,7 @@ def _normalise_reference(
 
 def _check_protocol(protocol: str) -> None:
     if protocol not in PROTOCOLS:
-        raise ValueError(f"protocol must be one of {list(PROTOCOLS)}, got {protocol!r}")
+        raise InputError(f"protocol must be one of {list(PROTOCOLS)}, got {protocol!r}")
 
 
 def _fmt(entry: dict[str, Any] | None, protocol: str, expected_tasks: int | None = None) -> str:
