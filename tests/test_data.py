@@ -324,7 +324,7 @@ class TestCLI:
             (["--tasks", "open-the-fridge"], "Unknown Meta-World task"),
             (["--num-points", "0"], "num_points"),
             (["--camera", "corner9"], "Unknown camera"),
-            (["--robot-demos", "-1"], "must be >= 0"),
+            (["--robot-demos", "-1"], "robot_demos must be an integer >= 0"),
             (["--max-episode-steps", "900"], "max_episode_steps"),
         ],
     )
@@ -334,8 +334,7 @@ class TestCLI:
         assert os.listdir(tmp_path) == []
 
     def test_help_explains_subcommands(self, capsys):
-        with pytest.raises(SystemExit):
-            cli_main(["--help"])
+        assert cli_main(["--help"]) == 0
         out = capsys.readouterr().out
         for cmd in ("generate", "info", "tasks"):
             assert cmd in out

@@ -131,7 +131,7 @@ def test_bad_input_names_the_accepted_values(tmp_path, capsys):
     # the CLI's switch
     with pytest.raises(SystemExit):
         cli_main(["generate", "--backend", "threads", "--out", str(tmp_path)])
-    assert "invalid choice: 'threads'" in capsys.readouterr().err
+    assert "invalid choice 'threads'" in capsys.readouterr().err
     argv = ["generate", "--backend", "serial", "--workers", "2", "--out", str(tmp_path)]
     assert cli_main(argv) == 2
     assert "serial generation backend runs in this process" in capsys.readouterr().err

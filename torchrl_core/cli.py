@@ -501,9 +501,7 @@ class Study:
     are skipped on a rerun, so an interrupted study resumes. Writes OUT/report/report.md (both
     protocols' tables), results.json and training_curves.png. An ablation may share the main
     study's OUT: it reuses the demos, encoders and identical cells, and writes
-    OUT/report-<name>/. `torchrl-core study --config x --help` does not list the shipped
-    configs: they are the TOML files of torchrl_core/configs/ (quickstart, cpu,
-    headline_state, paper, point_cloud_hard, ablation_*).
+    OUT/report-<name>/.
 
     Attributes:
         config: a shipped config name, or a TOML (or JSON) file.
@@ -727,6 +725,11 @@ def parse(argv: Sequence[str]) -> Any:
     command, rest = argv[0], list(argv[1:])
     default = _defaults(command, rest)
     kwargs = {} if default is None else {"default": default}
+    if command == "study":  # the shipped configs, listed from the package
+        from torchrl_core.pipeline.study import SHIPPED_STUDIES
+
+        doc = inspect.cleandoc(Study.__doc__ or "").split("Attributes:")[0].strip()
+        kwargs["description"] = f"{doc} Shipped configs: {', '.join(SHIPPED_STUDIES)}."
     return tyro.cli(
         COMMANDS[command],
         prog=f"torchrl-core {command}",

@@ -397,7 +397,10 @@ def load_study_config(name_or_path: str | Path, overrides: Sequence[str] = ()) -
         source = f"{name_or_path}.toml"
         text = resources.files("torchrl_core.configs").joinpath(source).read_text()
     elif path.is_file():
-        source, text = str(path), path.read_text()
+        try:
+            source, text = str(path), path.read_text()
+        except UnicodeDecodeError as err:
+            raise InputError(f"bad config file {path}: not a text file ({err}).") from err
     else:
         raise InputFileNotFoundError(
             f"no study config {str(name_or_path)!r}: give a TOML (or JSON) file or one of "
