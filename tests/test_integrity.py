@@ -565,6 +565,13 @@ def test_files_without_checksums_are_refused(artefacts, tmp_path):
         torch.save(torch.load(artefacts[kind], weights_only=False), plain)
         with pytest.raises(IntegrityError, match=rf"{kind}.pt' carries no checksum"):
             load(plain)
+    # checksum scheme 1 (the records and directory fields hashed apart, until 2026-12-20)
+    old = _copy(artefacts["encoder"], tmp_path / "scheme1.pt")
+    record = {"algorithm": "sha256", "scheme": 1, "covered_bytes": 10, "digest": "0" * 64}
+    with zipfile.ZipFile(old, mode="a") as archive:
+        archive.comment = json.dumps({"torchrl_core_checksum": record}).encode()
+    with pytest.raises(IntegrityError, match="scheme 1, written by an earlier torchrl_core"):
+        load_outcome_encoder(old)
     path = _copy(artefacts["dataset"], tmp_path / "robot")
     meta = json.loads((path / "metadata.json").read_text())
     del meta["integrity"]

@@ -10,14 +10,14 @@ What is atomic
 
 Torch files (encoders, prototype banks, policies, training checkpoints)
     :func:`torch.save` writes a zip archive; :func:`atomic_torch_save` puts a SHA-256 in the
-    archive's comment (the free-text field at its very end, which torch ignores). The digest covers
-    every byte torch wrote before its record directory (all record headers and data: the pickled
-    object and every tensor's bytes) and every field of that directory, and the end record is
-    checked against the directory: a one-byte change anywhere in the file is refused (tested on
-    every byte position outside the tensors' data, and on random ones inside). The object is
-    untouched: a plain :func:`torch.load` reads the file as before. :func:`verify_torch_file`
-    recomputes the digest before anything is unpickled; :func:`load_torch_file` verifies, loads
-    and checks ``format`` / ``format_version``.
+    archive's comment (the free-text field at its very end, which torch ignores, of a fixed
+    length). The digest covers every byte before the comment (the records, the pickled object,
+    every tensor's bytes, the directory and the end record), so a one-byte change anywhere in the
+    file is refused (tested on every byte position outside the tensors' data, and on random ones
+    inside), and reading it back parses no zip structure. The object is untouched: a plain
+    :func:`torch.load` reads the file as before. :func:`verify_torch_file` recomputes the digest
+    before anything is unpickled; :func:`load_torch_file` verifies, loads and checks ``format`` /
+    ``format_version``.
 
 Files without a checksum
     are refused: every torch file this package reads is one it wrote (a plain
@@ -41,7 +41,6 @@ import ctypes
 import hashlib
 import json
 import os
-import struct
 import tempfile
 import time
 import zipfile
@@ -77,11 +76,12 @@ __all__ = [
 ]
 
 CHECKSUM_KEY = "torchrl_core_checksum"
-_CHECKSUM_SCHEME = 1
+_CHECKSUM_SCHEME = 2  # 1: records + directory fields, with the end record parsed
 SKIP_VERIFY_ENV = "TORCHRL_CORE_SKIP_VERIFY"
 STALE_TEMP_SECONDS = 3600.0
 _CHUNK = 8 << 20
 _ZIP_MAGIC = b"PK\x03\x04"
+_END_RECORD = b"PK\x05\x06"
 
 
 class IntegrityError(InputError):
@@ -215,57 +215,13 @@ def remove_stale_temporaries(
 # -- torch files --------------------------------------------------------------------------------
 
 
-def _directory_listing(infos: list[zipfile.ZipInfo]) -> bytes:
-    """Every field of the records' directory entries (a zip reader may use any of them: torch's
-    treats an entry whose external attributes say "directory" as empty)."""
-    return "".join(
-        f"{i.filename}\0{i.header_offset}\0{i.compress_size}\0{i.file_size}\0{i.CRC}\0"
-        f"{i.compress_type}\0{i.flag_bits}\0{i.extract_version}\0{i.reserved}\0{i.volume}\0"
-        f"{i.internal_attr}\0{i.external_attr}\0{i.create_system}\0{i.create_version}\0"
-        f"{i.date_time}\0{i.extra.hex()}\0{i.comment.hex()}\n"
-        for i in infos
-    ).encode()
+def _trailer(digest: str) -> bytes:
+    """The archive comment that carries the checksum: a fixed length, whatever the digest."""
+    record = {"algorithm": "sha256", "scheme": _CHECKSUM_SCHEME, "digest": digest}
+    return json.dumps({CHECKSUM_KEY: record}).encode()
 
 
-_END_RECORD = b"PK\x05\x06"
-
-
-def _end_record_problem(f: Any, entries: int, start_dir: int) -> str | None:
-    """What is wrong with the archive's directory and end record that :mod:`zipfile` tolerates
-    but torch's reader does not (length fields, counts, offsets), if anything. ZIP64 archives
-    (over 4 GiB or 65535 records) are not checked."""
-    f.seek(start_dir)
-    tail = f.read()  # the directory, the end record and the comment: small
-    at = tail.rfind(_END_RECORD)
-    if at < 0 or len(tail) - at < 22:
-        return "it has no end record"
-    disk, cd_disk, on_disk, total, cd_size, cd_offset, comment_len = struct.unpack(
-        "<4H2LH", tail[at + 4 : at + 22]
-    )
-    if at + 22 + comment_len != len(tail):
-        return "its end record's comment length does not reach the end of the file"
-    if total == 0xFFFF or cd_offset == 0xFFFFFFFF or cd_size == 0xFFFFFFFF:
-        return None  # ZIP64: the values live in other records
-    if (disk, cd_disk) != (0, 0) or on_disk != total or total != entries:
-        return f"its end record counts {total} entries, the directory holds {entries}"
-    if cd_offset != start_dir or cd_size != at:
-        return "its end record does not match where the directory lies"
-    pos = 0
-    for _ in range(entries):  # each entry's length fields must lead exactly to the next one
-        if tail[pos : pos + 4] != b"PK\x01\x02":
-            return f"its directory entry at {start_dir + pos} is damaged"
-        name_len, extra_len, comment_len = struct.unpack("<3H", tail[pos + 28 : pos + 34])
-        pos += 46 + name_len + extra_len + comment_len
-    if pos != at:
-        return "its directory entries' lengths do not add up"
-    return None
-
-
-def _torch_digest(f: Any, covered: int, infos: list[zipfile.ZipInfo]) -> str:
-    digest = hashlib.sha256()
-    _feed(digest, f, 0, covered)
-    digest.update(_directory_listing(infos))
-    return digest.hexdigest()
+_TRAILER_LEN = len(_trailer("0" * 64))
 
 
 def _set_comment(f: Any, comment: bytes) -> None:
@@ -275,19 +231,16 @@ def _set_comment(f: Any, comment: bytes) -> None:
 
 
 def _append_checksum(f: Any) -> None:
-    """Puts the checksum in the comment of the torch archive open (read + write) in ``f``."""
+    """Puts the checksum in the comment of the torch archive open (read + write) in ``f``: a
+    placeholder of the final length first (zipfile writes the end record, comment length
+    included, once), then the SHA-256 of every byte before the comment over the placeholder."""
     f.flush()
-    _set_comment(f, b"{}")  # first let zipfile rewrite the directory, then hash it as it is
-    f.seek(0)
-    with zipfile.ZipFile(f) as archive:
-        infos, covered = archive.infolist(), archive.start_dir
-    record = {
-        "algorithm": "sha256",
-        "scheme": _CHECKSUM_SCHEME,
-        "covered_bytes": covered,
-        "digest": _torch_digest(f, covered, infos),
-    }
-    _set_comment(f, json.dumps({CHECKSUM_KEY: record}).encode())
+    _set_comment(f, _trailer("0" * 64))
+    size = f.seek(0, os.SEEK_END)
+    digest = hashlib.sha256()
+    _feed(digest, f, 0, size - _TRAILER_LEN)
+    f.seek(size - _TRAILER_LEN)
+    f.write(_trailer(digest.hexdigest()))
 
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike, *, checksum: bool = True) -> Path:
@@ -377,51 +330,48 @@ def verify_torch_file(
     )
     with open(path, "rb") as f:
         magic = f.read(4)
+        size = f.seek(0, os.SEEK_END)
+        f.seek(max(0, size - _TRAILER_LEN))
+        tail = f.read()
         try:
-            with zipfile.ZipFile(f) as archive:
-                infos, covered_actual = archive.infolist(), archive.start_dir
-                comment = archive.comment
-        except Exception as err:  # BadZipFile, EOFError, struct.error, UnicodeDecodeError...
-            if magic != _ZIP_MAGIC:  # not a zip archive: not a torch file of this package
-                raise _problem(path, what, unsigned, fix) from err
-            raise _problem(
-                path,
-                what,
-                f"is incomplete or corrupt (its zip directory cannot be read: {err}; a writer "
-                "killed mid-write leaves such a file, but never under the target's name)",
-                fix,
-            ) from err
-        try:
-            record = json.loads(comment)[CHECKSUM_KEY]
-            covered, expected = int(record["covered_bytes"]), str(record["digest"])
+            record = json.loads(tail)[CHECKSUM_KEY]
+            expected = str(record["digest"])
             algorithm, scheme = record.get("algorithm"), record.get("scheme")
-        except Exception as err:  # no comment (torch.save writes none), or a damaged one
-            if comment:
+        except Exception as err:  # no checksum comment (torch.save writes none), or a damaged one
+            if magic != _ZIP_MAGIC or tail[-22:-18] == _END_RECORD:
+                # not a zip archive, or one that ends with an end record and no comment
+                raise _problem(path, what, unsigned, fix) from err
+            if b'"scheme": 1' in tail:  # the comment of checksum scheme 1 is longer
+                raise _problem(
+                    path,
+                    what,
+                    "has a checksum of another kind (scheme 1, written by an earlier torchrl_core; "
+                    f"this one reads scheme {_CHECKSUM_SCHEME})",
+                    fix,
+                ) from err
+            if CHECKSUM_KEY.encode()[:8] in tail:
                 raise _problem(
                     path, what, f"is corrupt: its checksum cannot be read ({err!r})", fix
                 ) from err
-            raise _problem(path, what, unsigned, fix) from err
+            raise _problem(
+                path,
+                what,
+                "is incomplete or corrupt (its end is missing: a writer killed mid-write leaves "
+                "such a file, but never under the target's name; a copy cut short, too)",
+                fix,
+            ) from err
         if algorithm != "sha256" or scheme != _CHECKSUM_SCHEME:
             raise _problem(
                 path,
                 what,
                 f"has a checksum of another kind ({algorithm!r}, scheme {scheme!r}; this "
-                f"torchrl_core reads sha256 scheme {_CHECKSUM_SCHEME}): it was written by a newer "
+                f"torchrl_core reads sha256 scheme {_CHECKSUM_SCHEME}): it was written by another "
                 "torchrl_core",
                 fix,
             )
-        if covered != covered_actual:
-            raise _problem(
-                path,
-                what,
-                f"does not match its checksum (the checksum covers {covered} bytes, but the "
-                f"archive's directory starts at {covered_actual})",
-                fix,
-            )
-        end_problem = _end_record_problem(f, len(infos), covered_actual)
-        if end_problem is not None:
-            raise _problem(path, what, f"is corrupt: {end_problem}", fix)
-        actual = _torch_digest(f, covered, infos)
+        digest = hashlib.sha256()
+        _feed(digest, f, 0, size - _TRAILER_LEN)
+        actual = digest.hexdigest()
     if actual != expected:
         raise _problem(
             path,
