@@ -86,12 +86,6 @@ def _expand_tasks(names: Sequence[str]) -> list[str]:
     return list(dict.fromkeys(tasks))
 
 
-def _generate_default(name: str) -> Any:
-    from torchrl_core.data import generate_task_datasets
-
-    return _default(generate_task_datasets, name)
-
-
 @dataclass
 class Generate:
     """Roll out Meta-World's scripted experts and write one dataset per task and kind to
