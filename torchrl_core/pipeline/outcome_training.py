@@ -42,8 +42,7 @@ from torchrl_core.modules import (
     save_outcome_encoder,
 )
 from torchrl_core.objectives import OutcomeRepresentationLoss
-from torchrl_core.pipeline._device import check_device_name
-from torchrl_core.pipeline._finite import check_finite_frames, check_non_finite_policy
+from torchrl_core.pipeline._finite import check_finite_frames
 from torchrl_core.pipeline.distributed import (
     DistributedContext,
     OutcomeTrainingStep,
@@ -54,10 +53,10 @@ from torchrl_core.pipeline.training_loop import (
     LoopSettings,
     StepLoss,
     TrainingStage,
+    check_run_fields,
     run_training,
     start_run,
 )
-from torchrl_core.tasks import resolve_task_name
 
 __all__ = [
     "TRAINING_PRESETS",
@@ -182,26 +181,16 @@ class OutcomeTrainingConfig:
     on_non_finite: str = "raise"
 
     def __post_init__(self) -> None:
-        check_non_finite_policy(self.on_non_finite)
-        self.data = [
-            str(p) for p in ([self.data] if isinstance(self.data, (str, Path)) else self.data)
-        ]
-        self.device = check_device_name(self.device)
+        check_run_fields(self)
         if not 0.0 <= self.eval_fraction < 1.0:
             raise InputError(f"eval_fraction must be in [0, 1), got {self.eval_fraction}.")
-        counts = ("batch_size", "max_steps", "log_every", "checkpoint_every", "window")
-        for name in (*counts, "num_negatives", "num_step_frames"):
+        for name in ("max_steps", "window", "num_negatives", "num_step_frames"):
             check_int(getattr(self, name), name, minimum=1)
         if self.num_points is not None:
             check_int(self.num_points, "num_points", minimum=1)
-        for name in ("lr", "temperature"):
-            check_number(getattr(self, name), name, positive=True)
-        for name in ("weight_decay", "lambda_nce", "lambda_ttg", "lambda_term"):
+        check_number(self.temperature, "temperature", positive=True)
+        for name in ("lambda_nce", "lambda_ttg", "lambda_term"):
             check_number(getattr(self, name), name, minimum=0.0)
-        if self.max_minutes is not None:
-            check_number(self.max_minutes, "max_minutes", positive=True)
-        if self.tasks is not None:
-            self.tasks = [resolve_task_name(t) for t in self.tasks]
 
     def encoder_config(self, in_dim: int) -> OutcomeEncoderConfig:
         """The encoder's config: :attr:`preset` with :attr:`obs_key` and :attr:`encoder` applied.
@@ -458,18 +447,12 @@ def _train_outcome_encoder(
     check_finite_frames(frames, "Stage I")
     train_frames, eval_frames = _split_frames(frames, cfg.eval_fraction)
     stage = _OutcomeStage(cfg, ctx, train_frames, in_dim=frames.get(cfg.obs_key).shape[-1])
-    settings = LoopSettings(
+    settings = LoopSettings.for_config(
+        cfg,
         what="Stage I",
         desc="Stage I",
         experiment_name="stage1",
         total_steps=cfg.max_steps,
-        max_minutes=cfg.max_minutes,
-        log_every=cfg.log_every,
-        checkpoint_every=cfg.checkpoint_every,
-        on_non_finite=cfg.on_non_finite,
-        logger=cfg.logger,
-        seed=cfg.seed,
-        config=asdict(cfg),
         may_change=_RESUME_MAY_CHANGE,
         checkpoint_format=_CHECKPOINT_FORMAT,
         checkpoint_version=_CHECKPOINT_FORMAT_VERSION,

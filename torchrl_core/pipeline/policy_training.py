@@ -40,8 +40,8 @@ from torchrl_core.modules import (
     load_outcome_encoder,
     make_ema,
 )
-from torchrl_core.pipeline._device import check_device_name, to_cpu
-from torchrl_core.pipeline._finite import check_finite_frames, check_non_finite_policy
+from torchrl_core.pipeline._device import to_cpu
+from torchrl_core.pipeline._finite import check_finite_frames
 from torchrl_core.pipeline.distributed import (
     DistributedContext,
     TrainingStep,
@@ -57,6 +57,7 @@ from torchrl_core.pipeline.training_loop import (
     LoopSettings,
     StepLoss,
     TrainingStage,
+    check_run_fields,
     run_training,
     start_run,
 )
@@ -177,27 +178,16 @@ class PolicyTrainingConfig:
     on_non_finite: str = "raise"
 
     def __post_init__(self) -> None:
-        check_non_finite_policy(self.on_non_finite)
-        self.data = [
-            str(p) for p in ([self.data] if isinstance(self.data, (str, Path)) else self.data)
-        ]
-        self.device = check_device_name(self.device)
+        check_run_fields(self)
         if isinstance(self.policy, dict):
             self.policy = PolicyConfig.from_dict(self.policy)
-        if self.tasks is not None:
-            self.tasks = [resolve_task_name(t) for t in self.tasks]
-        counts = ("epochs", "batch_size", "eval_episodes", "eval_envs", "eval_max_steps")
-        for name in (*counts, "log_every", "checkpoint_every"):
+        for name in ("epochs", "eval_episodes", "eval_envs", "eval_max_steps"):
             check_int(getattr(self, name), name, minimum=1)
         check_int(self.eval_every, "eval_every (0: no evaluation)", minimum=0)
         check_int(self.warmup_steps, "warmup_steps", minimum=0)
-        check_number(self.lr, "lr", positive=True)
-        check_number(self.weight_decay, "weight_decay", minimum=0.0)
         check_number(self.ema_power, "ema_power", positive=True)
         if not 0.0 <= check_number(self.ema_max_decay, "ema_max_decay") < 1.0:
             raise InputError(f"ema_max_decay must be in [0, 1), got {self.ema_max_decay}.")
-        if self.max_minutes is not None:
-            check_number(self.max_minutes, "max_minutes", positive=True)
         if self.max_demos is not None:
             check_int(self.max_demos, "max_demos", minimum=1)
         source = self.policy.goal_source
@@ -919,18 +909,13 @@ def _train_policy(
     )
     torch.manual_seed(cfg.seed)
     stage = _PolicyStage(cfg, ctx, _load_policy_data(cfg, ctx.device))
-    settings = LoopSettings(
+    settings = LoopSettings.for_config(
+        cfg,
         what="Stage III",
         desc=f"Stage III ({cfg.policy.backbone}+{cfg.policy.goal})",
         experiment_name="stage3",
         total_steps=stage.total_steps,
-        max_minutes=cfg.max_minutes,
-        log_every=cfg.log_every,
         checkpoint_every=cfg.checkpoint_every * stage.steps_per_epoch,
-        on_non_finite=cfg.on_non_finite,
-        logger=cfg.logger,
-        seed=cfg.seed,
-        config=cfg.to_dict(),
         may_change=_RESUME_MAY_CHANGE,
         checkpoint_format=_CHECKPOINT_FORMAT,
         checkpoint_version=_CHECKPOINT_FORMAT_VERSION,

@@ -25,7 +25,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Collection
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -37,18 +37,61 @@ from torchrl.record.loggers import Logger, get_logger
 from tqdm.auto import tqdm
 
 from torchrl_core._io import atomic_torch_save, atomic_write_text, load_torch_file
+from torchrl_core._validation import check_int, check_number
 from torchrl_core.errors import NonFiniteError
-from torchrl_core.pipeline._device import rng_states, set_rng_states, to_cpu
-from torchrl_core.pipeline._finite import MAX_CONSECUTIVE_SKIPS, non_finite_loss_message
+from torchrl_core.pipeline._device import check_device_name, rng_states, set_rng_states, to_cpu
+from torchrl_core.pipeline._finite import (
+    MAX_CONSECUTIVE_SKIPS,
+    check_non_finite_policy,
+    non_finite_loss_message,
+)
 from torchrl_core.pipeline._run_dir import check_resumable, prepare_run_dir
 from torchrl_core.pipeline.distributed import DistributedContext, shard_bounds
+from torchrl_core.tasks import resolve_task_name
 
-__all__ = ["LoopResult", "LoopSettings", "StepLoss", "TrainingStage", "run_training", "start_run"]
+__all__ = [
+    "LoopResult",
+    "LoopSettings",
+    "StepLoss",
+    "TrainingStage",
+    "check_run_fields",
+    "run_training",
+    "start_run",
+]
 
 BAD_CHECKPOINT = (
     "Start this run again: overwrite=True (CLI: --overwrite; in a study, delete this "
     "checkpoint.pt and rerun)."
 )
+
+
+def check_run_fields(cfg: Any) -> None:
+    """Checks and normalises, in place, the fields every training config shares (Stage I's
+    :class:`~torchrl_core.pipeline.OutcomeTrainingConfig` and Stage III's
+    :class:`~torchrl_core.pipeline.PolicyTrainingConfig`): ``data`` as a list of str, ``device``,
+    ``tasks`` resolved, the batch size, logging and checkpoint periods, AdamW's ``lr`` and
+    ``weight_decay``, the time budget and the non-finite policy.
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> cfg = SimpleNamespace(data="d", device="cpu", tasks=["reach"], batch_size=8,
+        ...     log_every=1, checkpoint_every=1, lr=1e-3, weight_decay=0.0, max_minutes=None,
+        ...     on_non_finite="raise")
+        >>> check_run_fields(cfg)
+        >>> cfg.data, cfg.tasks
+        (['d'], ['reach-v3'])
+    """
+    check_non_finite_policy(cfg.on_non_finite)
+    cfg.data = [str(p) for p in ([cfg.data] if isinstance(cfg.data, (str, Path)) else cfg.data)]
+    cfg.device = check_device_name(cfg.device)
+    if cfg.tasks is not None:
+        cfg.tasks = [resolve_task_name(t) for t in cfg.tasks]
+    for name in ("batch_size", "log_every", "checkpoint_every"):
+        check_int(getattr(cfg, name), name, minimum=1)
+    check_number(cfg.lr, "lr", positive=True)
+    check_number(cfg.weight_decay, "weight_decay", minimum=0.0)
+    if cfg.max_minutes is not None:
+        check_number(cfg.max_minutes, "max_minutes", positive=True)
 
 
 @dataclass
@@ -110,6 +153,38 @@ class LoopSettings:
     checkpoint_format: str = "torchrl_core.checkpoint"
     checkpoint_version: int = 1
     per_rank_noise: bool = False
+
+    @classmethod
+    def for_config(cls, cfg: Any, **stage: Any) -> LoopSettings:
+        """The settings a training config gives every run (time budget, logging and checkpoint
+        cadence, non-finite policy, logger, seed, and its fields as the saved ``config``);
+        ``stage`` sets the rest and may replace any of them.
+
+        Examples:
+            >>> from types import SimpleNamespace
+            >>> from dataclasses import dataclass
+            >>> @dataclass
+            ... class Cfg:
+            ...     max_minutes: float | None = None
+            ...     log_every: int = 5
+            ...     checkpoint_every: int = 10
+            ...     on_non_finite: str = "raise"
+            ...     logger: str = ""
+            ...     seed: int = 3
+            >>> s = LoopSettings.for_config(Cfg(), what="demo", total_steps=20, checkpoint_every=4)
+            >>> s.seed, s.checkpoint_every, s.config["log_every"]
+            (3, 4, 5)
+        """
+        common = {
+            "max_minutes": cfg.max_minutes,
+            "log_every": cfg.log_every,
+            "checkpoint_every": cfg.checkpoint_every,
+            "on_non_finite": cfg.on_non_finite,
+            "logger": cfg.logger,
+            "seed": cfg.seed,
+            "config": asdict(cfg),
+        }
+        return cls(**{**common, **stage})
 
 
 @dataclass
