@@ -6,7 +6,7 @@ work) is evaluated on the same episodes by:
 
 - ``1 worker``: a ``SerialEnv`` of 2 envs stepped in this process (backend ``"serial"``);
 - ``2 workers``: a ``ParallelEnv`` of the same 2 envs, one worker process each, the policy
-  batched here (backend ``"parallel"``);
+  batched here (backend ``"processes"``);
 - with ``--ray`` (needs ``pip install ray``): 1 and 2 Ray actors, each with its own 2 envs and
   copy of the policy (backend ``"ray"``), rounds spread over the actors.
 
@@ -89,7 +89,7 @@ def bench(obs: str, task: str, episodes: int, max_steps: int, repeats: int, ray:
     make_actor = functools.partial(make_chunk_actor, policy, cfg.n_obs_steps, cfg.n_action_steps)
     settings = [
         ("1 worker: SerialEnv, this process", "serial", 1),
-        ("2 workers: ParallelEnv", "parallel", 2),
+        ("2 workers: ParallelEnv", "processes", 2),
     ]
     if ray:
         settings += [("1 worker: Ray actor", "ray", 1), ("2 workers: Ray actors", "ray", 2)]
@@ -106,7 +106,7 @@ def bench(obs: str, task: str, episodes: int, max_steps: int, repeats: int, ray:
                 res, startup = run_ray(make_env, make_actor, episodes, max_steps, workers)
             else:
                 res, startup = run_local(
-                    make_env, make_actor, episodes, max_steps, backend == "parallel"
+                    make_env, make_actor, episodes, max_steps, backend == "processes"
                 )
             outcome = (res.per_episode, res.steps_to_success)
             reference = reference or outcome

@@ -140,7 +140,7 @@ def test_reference_is_reproducible_through_the_backend_switch(reference):
 
 def test_parallel_backend_gives_the_serial_result(reference):
     result = run(make_env(parallel=True))
-    assert (result.backend, result.workers) == ("parallel", NUM_ENVS)
+    assert (result.backend, result.workers) == ("processes", NUM_ENVS)
     assert same_episodes(result, reference)
     assert result.faults == []
 
@@ -206,15 +206,15 @@ def test_every_round_failing_raises():
 
 
 def test_backend_switch_is_validated():
-    assert EVAL_BACKENDS == ("serial", "parallel", "ray")
+    assert EVAL_BACKENDS == ("serial", "processes", "ray")
     assert check_eval_backend("serial", None, 4) == 1
-    assert check_eval_backend("parallel", 4, 4) == 4
+    assert check_eval_backend("processes", 4, 4) == 4
     with pytest.raises(ValueError, match="accepted values"):
         check_eval_backend("dask", None, 4)
     with pytest.raises(ValueError, match="workers=1"):
         check_eval_backend("serial", 2, 4)
     with pytest.raises(ValueError, match="one worker process per env"):
-        check_eval_backend("parallel", 2, 4)
+        check_eval_backend("processes", 2, 4)
     with pytest.raises(ValueError, match="max_retries"):
         run(make_env(), max_retries=-1)
 
@@ -272,15 +272,15 @@ def test_policy_bundle_backends_and_study_key():
     bundle = PolicyBundle(policy.eval(), cfg, ["reach-v3"], None, None, None, {})
     kwargs = {"num_envs": 1, "max_steps": 16, "noise_seed": 3}
     serial = bundle.evaluate("reach", 2, **kwargs)
-    parallel = bundle.evaluate("reach", 2, parallel=True, **kwargs)  # the older spelling
-    assert (serial.backend, parallel.backend, parallel.workers) == ("serial", "parallel", 1)
+    parallel = bundle.evaluate("reach", 2, backend="processes", **kwargs)
+    assert (serial.backend, parallel.backend, parallel.workers) == ("serial", "processes", 1)
     assert same_episodes(serial, parallel) and serial.episodes == 2
     with pytest.raises(ValueError, match="accepted values"):
-        bundle.evaluate("reach", 4, backend="processes", **kwargs)
+        bundle.evaluate("reach", 4, backend="threads", **kwargs)
     # the study's switch: one key, checked when the config is built
-    study = StudyConfig(name="s", tasks=["reach"], methods=["mp1"], final_backend="parallel")
-    assert (study.final_backend, study.final_workers) == ("parallel", None)
+    study = StudyConfig(name="s", tasks=["reach"], methods=["mp1"], final_backend="processes")
+    assert (study.final_backend, study.final_workers) == ("processes", None)
     with pytest.raises(ValueError, match="one worker process per env"):
         StudyConfig(
-            name="s", tasks=["reach"], methods=["mp1"], final_backend="parallel", final_workers=3
+            name="s", tasks=["reach"], methods=["mp1"], final_backend="processes", final_workers=3
         )

@@ -17,7 +17,7 @@ from torchrl_core.errors import MissingDependencyError, RunError
 
 def _import_ray(
     what: str = "the 'ray' evaluation backend",
-    instead: str = "backend='serial' or 'parallel'",
+    instead: str = "backend='serial' or 'processes'",
 ) -> ModuleType:
     """Imports Ray, or raises an ImportError that says how to install it.
 

@@ -407,7 +407,7 @@ class Evaluate:
     tasks: list[str] | None = None
     episodes: int = 100
     envs: int = _evaluate_default("num_envs")
-    backend: Literal["serial", "parallel", "ray"] = _evaluate_default("backend")
+    backend: Literal["serial", "processes", "ray"] = _evaluate_default("backend")
     workers: int | None = None
     max_retries: int = _evaluate_default("max_retries")
     max_steps: int = _evaluate_default("max_steps")

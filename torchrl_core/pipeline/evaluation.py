@@ -20,7 +20,7 @@ whoever runs it, which gives two properties:
   the reason. Every fault caught is listed in :attr:`EvaluationResult.faults` and logged. Errors
   raised by the actor itself (a bug, an out-of-memory) are not env faults: they propagate.
 - **Backends.** ``"serial"`` (a :class:`~torchrl.envs.SerialEnv`: every env in this process),
-  ``"parallel"`` (a :class:`~torchrl.envs.ParallelEnv`: one worker process per env, the policy
+  ``"processes"`` (a :class:`~torchrl.envs.ParallelEnv`: one worker process per env, the policy
   batched here) and ``"ray"`` (:func:`evaluate_policy_ray`: rounds spread over Ray actors, each
   with its own envs and copy of the policy, on one machine or a cluster) give the same
   :class:`EvaluationResult` (timings aside) for the same seeds and ``num_envs``.
@@ -58,7 +58,7 @@ __all__ = [
 
 _EXPLORATION = {"random": ExplorationType.RANDOM, "deterministic": ExplorationType.DETERMINISTIC}
 #: The evaluation backends (see the module docstring): same results, different placement.
-EVAL_BACKENDS: tuple[str, ...] = ("serial", "parallel", "ray")
+EVAL_BACKENDS: tuple[str, ...] = ("serial", "processes", "ray")  # demo generation's names too
 _NOISE_SEED_STRIDE = 100_003
 
 
@@ -345,7 +345,7 @@ def _local_backend(env: EnvBase) -> tuple[str, int]:
 
     base = env.base_env if isinstance(env, TransformedEnv) else env
     if isinstance(base, ParallelEnv):
-        return "parallel", base.num_workers
+        return "processes", base.num_workers
     return "serial", 1
 
 
@@ -595,17 +595,17 @@ def evaluate_policy_ray(
 def check_eval_backend(backend: str, workers: int | None, num_envs: int) -> int:
     """Validates a backend choice; returns the number of worker processes it uses.
 
-    ``"serial"``: 1 (this process); ``"parallel"``: one process per env, so ``workers`` is
+    ``"serial"``: 1 (this process); ``"processes"``: one process per env, so ``workers`` is
     ``num_envs`` (or must equal it); ``"ray"``: ``workers`` actors (default 1), each with
     ``num_envs`` envs.
 
     Examples:
-        >>> check_eval_backend("parallel", None, 4), check_eval_backend("ray", 3, 4)
+        >>> check_eval_backend("processes", None, 4), check_eval_backend("ray", 3, 4)
         (4, 3)
         >>> check_eval_backend("threads", None, 4)
         Traceback (most recent call last):
         ...
-        torchrl_core.errors.InputError: unknown evaluation backend 'threads'; accepted values: ['serial', 'parallel', 'ray'].
+        torchrl_core.errors.InputError: unknown evaluation backend 'threads'; accepted values: ['serial', 'processes', 'ray'].
     """
     if backend not in EVAL_BACKENDS:
         raise InputError(
@@ -617,13 +617,13 @@ def check_eval_backend(backend: str, workers: int | None, num_envs: int) -> int:
         if workers not in (None, 1):
             raise InputError(
                 f"the serial backend runs in this process (workers=1), got workers={workers}; "
-                "use backend='parallel' (one process per env) or 'ray'."
+                "use backend='processes' (one process per env) or 'ray'."
             )
         return 1
-    if backend == "parallel":
+    if backend == "processes":
         if workers not in (None, num_envs):
             raise InputError(
-                f"the parallel backend (TorchRL's ParallelEnv) runs one worker process per env: "
+                f"the processes backend (TorchRL's ParallelEnv) runs one worker process per env: "
                 f"workers={workers} differs from num_envs={num_envs}; set num_envs={workers}."
             )
         return num_envs
@@ -655,7 +655,7 @@ def evaluate_with_backend(
 
     Keyword Args:
         backend: one of :data:`EVAL_BACKENDS` (see :func:`check_eval_backend`).
-        workers: worker processes (``"parallel"``: the env count; ``"ray"``: actors).
+        workers: worker processes (``"processes"``: the env count; ``"ray"``: actors).
 
     Examples:
         >>> import functools
@@ -688,7 +688,7 @@ def evaluate_with_backend(
         return evaluate_policy_ray(
             make_env, make_actor, episodes, workers=1 if workers is None else workers, **kwargs
         )
-    env = make_env(parallel=backend == "parallel")
+    env = make_env(parallel=backend == "processes")
     try:
         check_eval_backend(backend, workers, env.batch_size[0] if env.batch_size else 1)
         return evaluate_policy(make_actor(), env, episodes, **kwargs)

@@ -340,12 +340,10 @@ class PolicyBundle:
     ) -> EvaluationResult:
         """Success rate on ``episodes`` episodes of ``task`` (seeds from ``seed`` on).
 
-        ``backend`` (``"serial"``, ``"parallel"`` or ``"ray"``, with ``workers``) only places
+        ``backend`` (``"serial"``, ``"processes"`` or ``"ray"``, with ``workers``) only places
         the rollouts; env faults are retried ``max_retries`` times per round
         (:mod:`~torchrl_core.pipeline.evaluation`).
         """
-        if env_kwargs.pop("parallel", False) and backend == "serial":
-            backend = "parallel"  # the older spelling
         make_env = functools.partial(
             self.make_env,
             task,

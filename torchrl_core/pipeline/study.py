@@ -217,7 +217,7 @@ class StudyConfig:
         final_episodes: episodes of the final-checkpoint evaluation, per task.
         final_envs: envs stepped together in the final evaluation.
         final_backend: where the final evaluation's envs run, ``"serial"`` (this process),
-            ``"parallel"`` (TorchRL ``ParallelEnv``: one process per env) or ``"ray"``
+            ``"processes"`` (TorchRL ``ParallelEnv``: one process per env) or ``"ray"``
             (``final_workers`` Ray actors); the results do not depend on it, so it is not part
             of a cell's fingerprint (:mod:`~torchrl_core.pipeline.evaluation`).
         final_workers: worker processes of the final evaluation (``"ray"``: actors).
