@@ -143,8 +143,8 @@ def check_crop_box(
     if isinstance(crop_box, str):
         if crop_box not in CROP_BOXES:
             raise InputError(
-                f"unknown crop box {crop_box!r}; accepted names: {', '.join(CROP_BOXES)}, or "
-                "((x0, x1), (y0, y1), (z0, z1))."
+                f"crop_box: unknown name {crop_box!r}; accepted: {', '.join(CROP_BOXES)}, or "
+                "((x0, x1), (y0, y1), (z0, z1)) with each low < high."
             )
         return CROP_BOXES[crop_box]
     try:
