@@ -19,7 +19,6 @@ import inspect
 import io
 import json
 import os
-import pickle
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -431,10 +430,8 @@ class Evaluate:
         from torchrl_core.pipeline.policy_training import load_policy
         from torchrl_core.pipeline.results import wilson_interval
 
-        try:
-            bundle = load_policy(self.policy, map_location=resolve_device(self.device))
-        except (pickle.UnpicklingError, EOFError) as err:  # garbage where a policy.pt should be
-            raise InputError(f"{self.policy!r} is not a readable policy file: {err}") from err
+        # garbage where a policy.pt should be is refused by its checksum, naming the file
+        bundle = load_policy(self.policy, map_location=resolve_device(self.device))
         results = {}
         for task in self.tasks or bundle.tasks:
             res = bundle.evaluate(
@@ -771,9 +768,8 @@ def help_text(command: str) -> str:
 
 
 def _one_line(err: BaseException) -> str:
-    """The error's message on one line (a KeyError's without the quotes ``str`` adds)."""
-    text = err.args[0] if isinstance(err, KeyError) and err.args else str(err)
-    return " ".join(str(text).split()) or type(err).__name__
+    """The error's message on one line (an ``UnknownKeyError``'s ``str`` has no quotes)."""
+    return " ".join(str(err).split()) or type(err).__name__
 
 
 # Reported on one line: what the library raises on purpose (a message that names the argument,
