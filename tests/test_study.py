@@ -148,6 +148,9 @@ def test_shipped_configs_load_and_expand():
     assert sizes["headline_state"] == 8 * 10 * 3 + 2 * 10 * 3
     # DP, DP+VIP, DP+CORE and DP3, MP1, FlowPolicy x 3 (alone, +TEXT, +CORE); one policy per task
     assert sizes["paper"] == 12 * 50 * 3
+    # Tables 3 and 4 and Figure 5 on the headline's setting (MP1; the headline's rows reused)
+    assert sizes["headline_ablations"] == (6 + 6) * 10 * 3
+    assert sizes["headline_num_demos"] == (2 + 4) * 2 * 3
     assert sizes["table1_cpu"] == 7 * 5  # 7 methods on the point-cloud gate's 5 tasks
     paper = load_study_config("paper")
     assert {paper.method_obs(m) for m in paper.methods if m.startswith("dp+")} == {"pixels"}
@@ -199,6 +202,43 @@ def test_source_study_reuses_the_cpu_cells_and_no_point_cloud_folder(tmp_path):
     assert not set(prints["ablation_source"]) & set(prints["ablation_source_point_cloud"])
     removed = next(s for s in src.settings if s.name == "af_robot_removed")
     assert removed.demos == {"action_free_remove_robot": True} and src.obs == "state"
+
+
+def test_headline_ablations_reuse_the_headline_cells(tmp_path):
+    """The ablations of the identifiable study (Tables 3, 4 and Figure 5) run into the headline's
+    folder: their rows that are headline cells (MP1 alone, +CORE, the fixed random vector per
+    task, CORE from a frozen random encoder, CORE at 50 action-free demos) have the headline's
+    fingerprints, so they are read rather than run again, and every other row is new."""
+    from torchrl_core.pipeline.study import _Runner
+
+    head, abl, nd = (
+        load_study_config(n) for n in ("headline_state", "headline_ablations", "headline_num_demos")
+    )
+    prints = {
+        cfg.name: {
+            c.folder: _Runner(cfg, tmp_path, progress=False).cell_fingerprint(c)
+            for c in study_cells(cfg)
+        }
+        for cfg in (head, abl, nd)
+    }
+    for cfg in (abl, nd):
+        assert cfg.tasks == head.tasks or set(cfg.tasks) < set(head.tasks)
+        shared = set(prints[cfg.name]) & set(prints["headline_state"])
+        assert all(prints[cfg.name][f] == prints["headline_state"][f] for f in shared), cfg.name
+    reused = {
+        f.rsplit("/", 2)[0] for f in set(prints["headline_ablations"]) & set(prints[head.name])
+    }
+    assert reused == {
+        "default/mp1",
+        "default/mp1+core",
+        "default/mp1+random_task_goal",
+        "untrained/mp1+core",
+    }
+    assert len(prints["headline_ablations"]) == (6 + 6) * 10 * 3  # 6 methods + 6 settings
+    # Figure 5: the 50-demo row and MP1 alone are the headline's, 4 other counts are new
+    new = set(prints["headline_num_demos"]) - set(prints[head.name])
+    assert len(new) == 4 * 2 * 3 and all(f.startswith("af") for f in new)
+    assert len(set(prints["headline_ablations"].values())) == len(prints["headline_ablations"])
 
 
 def test_settings_are_compared_with_the_default_setting():

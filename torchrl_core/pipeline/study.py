@@ -111,6 +111,8 @@ SHIPPED_STUDIES = (
     "ablation_source_point_cloud",
     "point_cloud_hard",
     "headline_state",
+    "headline_ablations",
+    "headline_num_demos",
     "table1_cpu",
 )
 
