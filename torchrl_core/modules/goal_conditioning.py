@@ -35,8 +35,11 @@ class GoalConditioning(nn.Module):
     * ``"no_z_t"``: ``cat[obs_feature, z_goal]`` (paper ablation "w/o z_t");
     * ``"no_z_goal"``: ``cat[obs_feature, z_t]`` (paper ablation "w/o z_goal");
     * ``"gated_delta"``: ``cat[obs_feature, z_t, z_goal, g * (z_goal - z_t)]`` with a learnable
-      scalar gate ``g`` initialised to zero (the variant of the authors' release), so training
-      starts from the ``"core"`` condition with a zero block appended.
+      scalar gate ``g`` initialised to zero, so training starts from the ``"core"`` condition with
+      a zero block appended. It is after the authors' release, not the same: the release conditions
+      on ``[z_t; z_goal; z_goal - z_t]``, plainly concatenated in its MP1 variant, and in its DP3
+      variant as a zero-initialised gate times a LayerNorm of that whole goal feature; here only
+      the difference is gated, and there is no LayerNorm.
 
     Random or text goals are produced upstream; they only change what ``z_goal`` holds (set
     ``z_goal_dim`` accordingly, e.g. 384 for a sentence embedding next to a 64-d ``z_t``: the

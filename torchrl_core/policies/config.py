@@ -16,15 +16,17 @@ method                  condition (paper eq. 6)              ``z_goal`` comes fr
 ``no_z_goal``           ``[obs; z_t]`` ("w/o z_goal")        -
 ``random_goal``         ``[obs; z_t; z_goal]``               a random unit vector per episode
 ``random_task_goal``    ``[obs; z_t; z_goal]``               a fixed random unit vector per task
-``gated_delta``         ``[obs; z_t; z_goal; g(z_goal-z_t)]`` the goal prototype (the authors' release)
+``gated_delta``         ``[obs; z_t; z_goal; g(z_goal-z_t)]`` the goal prototype
 ``vip``                 ``[obs; z_t; z_goal]`` (VIP)          the goal prototype of a VIP encoder
 ======================  ===================================  ========================================
 
 ``text`` is the paper's +TEXT: "the same policy backbones and conditioning interface as CORE, but
 replace z_goal with a frozen text embedding", so it reads ``z_t`` too and CORE - TEXT compares the
 prototype with the instruction alone. ``text_only`` is the +TEXT of this library's first studies.
-``random_task_goal`` is the identity control: a per-task constant with no outcome structure,
-where ``random_goal`` (a new vector each episode) removes the task's identity as well.
+``gated_delta`` is after the authors' release, not the same (see
+:class:`~torchrl_core.modules.GoalConditioning`). ``random_task_goal`` is the identity control:
+a per-task constant with no outcome structure, where ``random_goal`` (a new vector each episode)
+removes the task's identity as well.
 ``vip`` is the paper's VIP baseline: the same interface as CORE, with ``z_t`` and ``z_goal`` from
 an encoder trained with VIP's objective on the same action-free demos
 (``OutcomeTrainingConfig(objective="vip")``; the studies train it so), so that CORE - VIP
