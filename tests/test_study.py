@@ -331,6 +331,9 @@ def test_study_end_to_end_resume_and_kill(tmp_path, monkeypatch):
     assert "none recorded (1 of the cells kept no stage times)" in report
     with pytest.raises(ValueError, match="another config"):
         run_study(StudyConfig(**(TINY | {"seeds": [1]})), out, progress=False)
+    # its words are not its identity: a corrected description resumes the same study
+    reworded = StudyConfig(**(TINY | {"description": "the same cells, better words"}))
+    assert run_study(reworded, out, progress=False, finished_only=True)["total"] == 2
     # a folder made before a config field existed resumes while the field keeps its default
     saved = json.loads((out / "config.json").read_text())
     del saved["image_stage1"]

@@ -965,8 +965,16 @@ def run_study(
         saved = json.loads(config_file.read_text())
         # where it runs (device, evaluation backend) is not part of a study's identity: a
         # study may resume on another device or backend (nor are its videos: replays that
-        # change no result)
-        placement = ("device", "final_backend", "final_workers", "final_videos", "demo_backend")
+        # change no result, nor its words: the description and the paper's numbers quoted)
+        placement = (
+            "device",
+            "final_backend",
+            "final_workers",
+            "final_videos",
+            "demo_backend",
+            "description",
+            "paper_reference",
+        )
         saved = {k: v for k, v in saved.items() if k not in placement}
         same = {k: v for k, v in json.loads(json.dumps(wanted)).items() if k not in placement}
         # a field added since the folder was made, at its default, changes nothing
