@@ -23,12 +23,12 @@ def _archive_module():
     return module
 
 
-def _kept_cells() -> dict[str, list[CellResult]]:
+def _kept_cells(archive: Path = ARCHIVE) -> dict[str, list[CellResult]]:
     return {
-        str(f.parent.relative_to(ARCHIVE)): [
+        str(f.parent.relative_to(archive)): [
             CellResult.from_dict(c) for c in _read_cell_result(f)["cells"]
         ]
-        for f in sorted(ARCHIVE.rglob("result.json"))
+        for f in sorted(archive.rglob("result.json"))
     }
 
 
@@ -47,9 +47,12 @@ def test_the_main_studies_are_committed():
 
 @pytest.mark.parametrize("study", COMMITTED_STUDIES)
 def test_committed_report_matches_kept_cells(study):
-    """Every cell in a committed report is a kept cell with the same counts, and vice versa."""
+    """Every cell in a committed report is a kept cell with the same counts, and vice versa: the
+    cells of the study's own archive (``docs/results/<study>/cells``) where it keeps one, else of
+    the cpu study's folder (``docs/results/cells``, shared by its ablations)."""
     cfg = load_study_config(study)
-    kept = _kept_cells()
+    own = ROOT / "docs" / "results" / study / "cells"
+    kept = _kept_cells(own if own.is_dir() else ARCHIVE)
     report = json.loads((ROOT / "docs/results" / study / "results.json").read_text())
     reported = {
         (r["method"], r["seed"], CellResult.from_dict(r).task): CellResult.from_dict(r)
