@@ -182,21 +182,25 @@ def test_point_cloud_studies_name_their_crop_and_goal_visibility():
     assert runner.state_dim(state.settings[0]) == 21
 
 
+def _fingerprints(out, *names):
+    """The shipped configs ``names`` and, per config name, ``{cell folder: fingerprint}`` of
+    all its cells: which cells two studies sharing a folder would share."""
+    from torchrl_core.pipeline.study import _Runner
+
+    cfgs = [load_study_config(n) for n in names]
+    prints = {}
+    for cfg in cfgs:
+        runner = _Runner(cfg, out, progress=False)
+        prints[cfg.name] = {c.folder: runner.cell_fingerprint(c) for c in study_cells(cfg)}
+    return cfgs, prints
+
+
 def test_source_study_reuses_the_cpu_cells_and_no_point_cloud_folder(tmp_path):
     """ablation_source's default rows are the cpu study's seed-0 cells (same fingerprint), and
     none of its cells shares a folder with the point-cloud version (which would be an error)."""
-    from torchrl_core.pipeline.study import _Runner
-
-    cpu, src, pc = (
-        load_study_config(n) for n in ("cpu", "ablation_source", "ablation_source_point_cloud")
+    (cpu, src, pc), prints = _fingerprints(
+        tmp_path, "cpu", "ablation_source", "ablation_source_point_cloud"
     )
-    prints = {
-        cfg.name: {
-            c.folder: _Runner(cfg, tmp_path, progress=False).cell_fingerprint(c)
-            for c in study_cells(cfg)
-        }
-        for cfg in (cpu, src, pc)
-    }
     reused = {f for f, h in prints["ablation_source"].items() if prints["cpu"].get(f) == h}
     assert reused == {"default/mp1/multitask/seed0", "default/mp1+core/multitask/seed0"}
     assert not set(prints["ablation_source"]) & set(prints["ablation_source_point_cloud"])
@@ -209,18 +213,9 @@ def test_headline_ablations_reuse_the_headline_cells(tmp_path):
     folder: their rows that are headline cells (MP1 alone, +CORE, the fixed random vector per
     task, CORE from a frozen random encoder, CORE at 50 action-free demos) have the headline's
     fingerprints, so they are read rather than run again, and every other row is new."""
-    from torchrl_core.pipeline.study import _Runner
-
-    head, abl, nd = (
-        load_study_config(n) for n in ("headline_state", "headline_ablations", "headline_num_demos")
+    (head, abl, nd), prints = _fingerprints(
+        tmp_path, "headline_state", "headline_ablations", "headline_num_demos"
     )
-    prints = {
-        cfg.name: {
-            c.folder: _Runner(cfg, tmp_path, progress=False).cell_fingerprint(c)
-            for c in study_cells(cfg)
-        }
-        for cfg in (head, abl, nd)
-    }
     for cfg in (abl, nd):
         assert cfg.tasks == head.tasks or set(cfg.tasks) < set(head.tasks)
         shared = set(prints[cfg.name]) & set(prints["headline_state"])
