@@ -966,7 +966,7 @@ def run_study(
         # where it runs (device, evaluation backend) is not part of a study's identity: a
         # study may resume on another device or backend (nor are its videos: replays that
         # change no result, nor its words: the description and the paper's numbers quoted)
-        placement = (
+        not_identity = (
             "device",
             "final_backend",
             "final_workers",
@@ -975,8 +975,8 @@ def run_study(
             "description",
             "paper_reference",
         )
-        saved = {k: v for k, v in saved.items() if k not in placement}
-        same = {k: v for k, v in json.loads(json.dumps(wanted)).items() if k not in placement}
+        saved = {k: v for k, v in saved.items() if k not in not_identity}
+        same = {k: v for k, v in json.loads(json.dumps(wanted)).items() if k not in not_identity}
         # a field added since the folder was made, at its default, changes nothing
         same = {k: v for k, v in same.items() if k in saved or v != _field_default(k)}
         if saved != same:
