@@ -16,8 +16,8 @@ ROOT = Path(__file__).resolve().parents[1]
 ARCHIVE = ROOT / "docs" / "results" / "cells"
 
 
-def _archive_module():
-    spec = importlib.util.spec_from_file_location("cell_archive", ROOT / "scripts/cell_archive.py")
+def _archive_module(name: str = "cell_archive"):
+    spec = importlib.util.spec_from_file_location(name, ROOT / f"scripts/{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -102,3 +102,39 @@ def test_conflict_and_corrupt_cells_are_refused(tmp_path, capsys):
     assert archive.main(["restore", "--runs", str(runs), "--archive", str(ARCHIVE)]) == 1
     assert "conflict (left alone)" in capsys.readouterr().err
     assert archive.main(["save", "--runs", str(tmp_path / "none")]) == 2
+
+
+def test_cells_table_shows_each_seed_and_fair_means(capsys):
+    """The status table (scripts/cells_table.py) of the headline's kept cells: one row per task of
+    the config, one value per seed, and each seed's mean only over tasks complete for every column."""
+    table_script = _archive_module("cells_table")
+    cells = ROOT / "docs/results/headline_state/cells/default"
+    finals = table_script._finals(cells)
+    cfg = load_study_config("headline_state")
+    assert table_script.main([str(cells), "--config", "headline_state", "--methods", "mp1"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    rows = [line for line in lines[2:] if not line.startswith("| **")]
+    assert [r.split(" | ")[0].removeprefix("| ") for r in rows] == [
+        t.removesuffix("-v3") for t in cfg.tasks
+    ]
+    assert all(r.count(" / ") == len(cfg.seeds) - 1 for r in rows)
+    seed0 = [finals[t, "mp1", 0] for t in cfg.tasks]
+    assert f"| **mean, seed 0 ({len(seed0)} tasks)** | {sum(seed0) / len(seed0):.1f} |" in lines
+    assert table_script.main([str(cells), "--methods", "nope"]) == 2
+    assert "no kept cell has method(s) ['nope']" in capsys.readouterr().err
+
+
+def test_results_pages_status_tables_are_current():
+    """A results page's marked per-seed table (<!-- cells_table ... -->) is what its kept cells
+    give now: a kept cell added without updating the page fails here
+    (fix: python scripts/cells_table.py --update PAGE)."""
+    table_script = _archive_module("cells_table")
+    pages = [
+        p
+        for p in sorted((ROOT / "docs/results").glob("*/README.md"))
+        if table_script.BLOCK.search(p.read_text())
+    ]
+    assert pages, "no results page keeps a cells_table block"
+    for page in pages:
+        text = page.read_text()
+        assert table_script.updated_page(text) == text, f"{page} is stale: run --update on it"
