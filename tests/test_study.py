@@ -151,6 +151,8 @@ def test_shipped_configs_load_and_expand():
     # Tables 3 and 4 and Figure 5 on the headline's setting (MP1; the headline's rows reused)
     assert sizes["headline_ablations"] == (6 + 6) * 10 * 3
     assert sizes["headline_num_demos"] == (2 + 4) * 2 * 3
+    # the headline's design on point clouds: 4 arms x 6 Hard tasks x 3 seeds, and the random encoder
+    assert sizes["headline_point_cloud"] == 4 * 6 * 3 + 6 * 3
     assert sizes["table1_cpu"] == 7 * 5  # 7 methods on the point-cloud gate's 5 tasks
     paper = load_study_config("paper")
     assert {paper.method_obs(m) for m in paper.methods if m.startswith("dp+")} == {"pixels"}
@@ -234,6 +236,19 @@ def test_headline_ablations_reuse_the_headline_cells(tmp_path):
     new = set(prints["headline_num_demos"]) - set(prints[head.name])
     assert len(new) == 4 * 2 * 3 and all(f.startswith("af") for f in new)
     assert len(set(prints["headline_ablations"].values())) == len(prints["headline_ablations"])
+
+
+def test_point_cloud_headline_reuses_the_point_cloud_hard_cells(tmp_path):
+    """The point-cloud headline runs into point_cloud_hard's folder: that study's 12 cells (MP1 alone
+    and +CORE, seed 0, the 6 Hard tasks) are its own seed-0 cells (same fingerprints), every other
+    cell is new, and it keeps the headline's arms and the frozen-random-encoder setting."""
+    (hard, head), prints = _fingerprints(tmp_path, "point_cloud_hard", "headline_point_cloud")
+    shared = set(prints[hard.name]) & set(prints[head.name])
+    assert shared == set(prints[hard.name]) and len(shared) == 12
+    assert all(prints[hard.name][f] == prints[head.name][f] for f in shared)
+    assert head.methods == [m for m in load_study_config("headline_state").methods if "mp1" in m]
+    assert [s.name for s in head.settings] == ["default", "untrained"]
+    assert head.paired_statistics and not head.multi_task
 
 
 def test_settings_are_compared_with_the_default_setting():

@@ -113,6 +113,7 @@ SHIPPED_STUDIES = (
     "headline_state",
     "headline_ablations",
     "headline_num_demos",
+    "headline_point_cloud",
     "table1_cpu",
 )
 
