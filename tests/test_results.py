@@ -343,10 +343,11 @@ def test_write_report_files_and_round_trip(tmp_path, cells):
         paper_reference=reference,
         extra_markdown="Run with `make eval`.",
     )
-    assert set(paths) == {"results", "report", "plot", "final_plot"}
+    assert set(paths) == {"results", "report", "plot", "final_plot", "paired_plot"}
     assert all(p.is_file() for p in paths.values())
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [
         "final_success.png",
+        "paired_differences.png",
         "report.md",
         "results.json",
         "training_curves.png",
@@ -400,6 +401,7 @@ def test_failed_write_keeps_the_old_file(tmp_path, cells, monkeypatch):
     assert paths["report"].read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == [
         "final_success.png",
+        "paired_differences.png",
         "report.md",
         "results.json",
         "training_curves.png",
@@ -453,6 +455,43 @@ def test_paired_difference_against_hand_computed_values():
         ("mp1", "mp1+core"),
         ("mp1+core", "mp1+core [w/o L_ttg]"),
     ]
+
+
+def test_paired_differences_plot_pairs_each_seed(tmp_path):
+    """The paired plot's rows are each task's per-seed differences (same task, same seed), one
+    panel per pair; bad pairs are refused before a file is written; a report without pairs
+    removes a stale plot."""
+    from torchrl_core.pipeline.results.plots import _seed_differences
+
+    rows = [("reach", 0, 5, 8), ("reach", 1, 6, 5), ("push", 0, 2, 3), ("push", 1, 4, 4)]
+    cells = [_cell(t, "dp3", s, [], a, final_episodes=10) for t, s, a, _ in rows]
+    cells += [_cell(t, "dp3+core", s, [], b, final_episodes=10) for t, s, _, b in rows]
+    cells += [_cell("reach", "dp3+text", 0, [], 9, final_episodes=10)]  # seed 0 only
+    as_cells = [R.CellResult.from_dict(c) for c in cells]
+    diffs = _seed_differences(as_cells, "dp3", "dp3+core")
+    assert {t: [(s, round(d, 6)) for s, d in v] for t, v in diffs.items()} == {
+        "reach-v3": [(0, 0.3), (1, -0.1)],
+        "push-v3": [(0, 0.1), (1, 0.0)],
+    }
+    assert _seed_differences(as_cells, "dp3+text", "dp3+core") == {
+        "reach-v3": [(0, pytest.approx(-0.1))]
+    }
+    one = R.plot_paired_differences(cells, [("dp3", "dp3+core")], tmp_path / "one.png")
+    two = R.plot_paired_differences(
+        cells, [("dp3", "dp3+core"), ("dp3+text", "dp3+core")], tmp_path / "two.png"
+    )
+    (w1, _), (w2, _) = _png_size(one), _png_size(two)
+    assert round(w2 / w1) == 2  # a panel per pair
+    with pytest.raises(ValueError, match="at least one"):
+        R.plot_paired_differences(cells, [], tmp_path / "x.png")
+    with pytest.raises(ValueError, match="share no \\(task, seed\\) cell"):
+        R.plot_paired_differences(cells, [("dp3", "mp1")], tmp_path / "x.png")
+    assert not (tmp_path / "x.png").exists()
+    out = tmp_path / "report"
+    assert write_report(cells, out, title="t")["paired_plot"].is_file()
+    alone = [c for c in cells if c["method"] == "dp3"]
+    assert "paired_plot" not in write_report(alone, out, title="t")
+    assert not (out / "paired_differences.png").exists()
 
 
 def test_report_lists_paired_differences(tmp_path, cells):

@@ -46,6 +46,7 @@ _EXPORTS: dict[str, str] = {
     "mean_std": "torchrl_core.pipeline.results",
     "paired_difference": "torchrl_core.pipeline.results",
     "plot_final_success": "torchrl_core.pipeline.results",
+    "plot_paired_differences": "torchrl_core.pipeline.results",
     "plot_success_sweep": "torchrl_core.pipeline.results",
     "plot_training_curves": "torchrl_core.pipeline.results",
     "read_results": "torchrl_core.pipeline.results",

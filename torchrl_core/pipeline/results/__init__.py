@@ -33,6 +33,7 @@ from __future__ import annotations
 
 from torchrl_core.pipeline.results.plots import (
     plot_final_success,
+    plot_paired_differences,
     plot_success_sweep,
     plot_training_curves,
 )
@@ -68,6 +69,7 @@ __all__ = [
     "mean_std",
     "paired_difference",
     "plot_final_success",
+    "plot_paired_differences",
     "plot_success_sweep",
     "plot_training_curves",
     "read_results",

@@ -18,10 +18,15 @@ from torchrl_core.pipeline.results.records import (
     _as_cell,
     _task_order,
 )
-from torchrl_core.pipeline.results.statistics import mean_std
+from torchrl_core.pipeline.results.statistics import mean_std, paired_difference, summarise
 from torchrl_core.pipeline.results.tables import _normalise_reference
 
-__all__ = ["plot_final_success", "plot_success_sweep", "plot_training_curves"]
+__all__ = [
+    "plot_final_success",
+    "plot_paired_differences",
+    "plot_success_sweep",
+    "plot_training_curves",
+]
 
 
 def _curve(cells: list[CellResult]) -> dict[int, tuple[float, float]]:
@@ -222,6 +227,103 @@ def plot_final_success(
         fig.legend([diamond], ["paper (reported)"], loc="lower center", fontsize=7, frameon=False)
         rect = (0.0, 0.06, 1.0, 1.0)
     fig.tight_layout(rect=rect)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=120)
+    return atomic_write_bytes(Path(path), buffer.getvalue())
+
+
+def _seed_differences(
+    cells: Sequence[CellResult], a: str, b: str
+) -> dict[str, list[tuple[int, float]]]:
+    """task -> [(seed, b's final rate - a's)] over the seeds where both methods have the task."""
+    final = {(c.task, c.method, c.seed): c.final_rate for c in cells}
+    out: dict[str, list[tuple[int, float]]] = {}
+    for (task, method, seed), rate in final.items():
+        if method == a and (task, b, seed) in final:
+            out.setdefault(task, []).append((seed, final[task, b, seed] - rate))
+    return {t: sorted(out[t]) for t in sorted(out, key=_task_order)}
+
+
+def plot_paired_differences(
+    cells: Iterable[CellResult | Mapping[str, Any]],
+    pairs: Sequence[tuple[str, str]],
+    path: str | os.PathLike,
+    *,
+    level: float = 0.95,
+) -> Path:
+    """The paired comparisons as a picture: one panel per pair ``(a, b)``, one row per task,
+    each seed's final-checkpoint difference ``b - a`` (same task, same seed) as a dot, their
+    mean as a bar, and a last row with the mean over tasks and its Student-t interval
+    (:func:`paired_difference`). A reader sees at once whether a mean difference comes from
+    every task or from a few, and how far one seed moves it. Written atomically as PNG.
+
+    Args:
+        cells: evaluation records (:class:`CellResult` or their dicts).
+        pairs: ``(a, b)`` method pairs, e.g. from :func:`default_comparisons`.
+        path: the PNG to write.
+        level: the interval's level.
+
+    Raises:
+        InputError: no pair, or a pair whose methods share no task and seed.
+
+    Examples:
+        >>> import shutil, tempfile, pathlib
+        >>> cells = [{"task": t, "method": m, "seed": s, "evaluations": [],
+        ...           "final": {"successes": n, "episodes": 20}}
+        ...          for t, m, s, n in [("reach", "a", 0, 9), ("reach", "b", 0, 14),
+        ...                             ("reach", "a", 1, 10), ("reach", "b", 1, 12),
+        ...                             ("push", "a", 0, 5), ("push", "b", 0, 4)]]
+        >>> folder = pathlib.Path(tempfile.mkdtemp())
+        >>> out = plot_paired_differences(cells, [("a", "b")], folder / "d.png")
+        >>> out.read_bytes()[:4] == b"\\x89PNG"
+        True
+        >>> shutil.rmtree(folder)
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
+
+    cell_list = [_as_cell(c) for c in cells]
+    if not pairs:
+        raise InputError("plot_paired_differences needs at least one (a, b) method pair")
+    panels = []
+    for a, b in pairs:
+        by_task = _seed_differences(cell_list, a, b)
+        if not by_task:
+            raise InputError(f"methods {a!r} and {b!r} share no (task, seed) cell to pair")
+        panels.append((a, b, by_task))
+    summary = summarise(cell_list, level=level)
+    rows = max(len(by_task) for _, _, by_task in panels) + 1
+    fig = Figure(figsize=(4.2 * len(panels), 1.3 + 0.32 * rows))
+    FigureCanvasAgg(fig)
+    for i, (a, b, by_task) in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), i + 1)
+        tasks = list(by_task)
+        for y, task in enumerate(tasks):
+            diffs = [100 * d for _, d in by_task[task]]
+            ax.barh(y, statistics.fmean(diffs), color="C0", alpha=0.35)
+            for seed, d in by_task[task]:
+                ax.plot(100 * d, y, "o", color=f"C{1 + seed % 9}", markersize=3.5)
+        d = paired_difference(summary, a, b, level=level)
+        y = len(tasks)
+        ax.plot(100 * d["mean"], y, "D", color="black", markersize=5)
+        if d["ci_low"] is not None:
+            ax.hlines(y, 100 * d["ci_low"], 100 * d["ci_high"], color="black", linewidth=1.2)
+        ax.axvline(0, color="black", linewidth=0.8)
+        labels = [t.removesuffix("-v3") for t in tasks] + [f"mean of {d['num_tasks']}"]
+        ax.set_yticks(range(len(labels)), labels, fontsize=7)
+        ax.invert_yaxis()
+        ax.set_title(f"{b} − {a}", fontsize=9)
+        ax.set_xlabel("final success difference (points)")
+        ax.grid(axis="x", alpha=0.3)
+    seeds = sorted({c.seed for c in cell_list})
+    handles = [
+        Line2D([], [], marker="o", color=f"C{1 + s % 9}", linestyle="none", markersize=4)
+        for s in seeds
+    ] + [Line2D([], [], marker="D", color="black", markersize=4)]
+    labels = [f"seed {s}" for s in seeds] + [f"mean over tasks, {level:.0%} Student-t interval"]
+    fig.legend(handles, labels, loc="lower center", ncol=len(handles), fontsize=7, frameon=False)
+    fig.tight_layout(rect=(0.0, 0.07, 1.0, 1.0))
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=120)
     return atomic_write_bytes(Path(path), buffer.getvalue())

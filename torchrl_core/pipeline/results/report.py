@@ -16,6 +16,7 @@ from torchrl_core.errors import InputError
 from torchrl_core.persistence import atomic_write_bytes
 from torchrl_core.pipeline.results.plots import (
     plot_final_success,
+    plot_paired_differences,
     plot_success_sweep,
     plot_training_curves,
 )
@@ -46,7 +47,8 @@ def write_report(
 ) -> dict[str, Path]:
     """Writes ``results.json`` (cells + summary), ``report.md`` (both protocols' tables and
     definitions, the paper's numbers beside ours when ``paper_reference`` is given),
-    ``final_success.png`` (:func:`plot_final_success`) and ``training_curves.png`` into
+    ``final_success.png`` (:func:`plot_final_success`), ``training_curves.png`` and, when it
+    compares method pairs, ``paired_differences.png`` (:func:`plot_paired_differences`) into
     ``out_dir``, each atomically.
 
     Args:
@@ -62,7 +64,8 @@ def write_report(
         k, level: top-k of the DP3 protocol and Wilson interval level.
 
     Returns:
-        ``{"results": ..., "report": ..., "plot": ..., "final_plot": ...}`` paths.
+        ``{"results": ..., "report": ..., "plot": ..., "final_plot": ...}`` paths, and
+        ``"paired_plot"`` when there are pairs.
 
     Examples:
         >>> import shutil, tempfile
@@ -108,6 +111,7 @@ def write_report(
         markdown_tables(summary, "final", paper_reference=paper_reference),
         f"![final success per method]({bars_path.name})\n",
         *_paired_sections(cell_list, summary, pairs, len(seeds), level),
+        *_paired_plot(cell_list, pairs, out / "paired_differences.png", level),
         "## Training curves\n",
         f"![training curves]({plot_path.name})\n",
     ]
@@ -119,6 +123,7 @@ def write_report(
         "report": report_path,
         "plot": plot_path,
         "final_plot": bars_path,
+        **({"paired_plot": out / "paired_differences.png"} if pairs else {}),
     }
 
 
@@ -208,6 +213,18 @@ def _paired_sections(
         "other tasks." + few_seeds + "\n",
         comparison_table(cells, pairs, level=level) + "\n",
     ]
+
+
+def _paired_plot(
+    cells: Sequence[CellResult], pairs: Sequence[tuple[str, str]], path: Path, level: float
+) -> list[str]:
+    """The paired comparisons' picture (:func:`plot_paired_differences`), where there are any;
+    a stale one from an earlier report of the folder is removed, so it never shows other cells."""
+    if not pairs:
+        path.unlink(missing_ok=True)
+        return []
+    plot_paired_differences(cells, pairs, path, level=level)
+    return [f"![paired differences per task and seed]({path.name})\n"]
 
 
 def report_header(

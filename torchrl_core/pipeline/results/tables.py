@@ -14,18 +14,22 @@ __all__ = ["default_comparisons", "markdown_tables"]
 
 
 def default_comparisons(methods: Sequence[str]) -> list[tuple[str, str]]:
-    """The pairs a report compares: ``(x, x+core)``, ``(x+text, x+core)`` and
-    ``(x+text_only, x+core)`` for each backbone ``x``, then each other variant of ``x`` (an
-    ablation row) against ``x+core``.
+    """The pairs a report compares: ``(x, x+core)``, ``(x+text, x+core)``,
+    ``(x+text_only, x+core)`` and ``(x+random_task_goal, x+core)`` for each backbone ``x`` (CORE
+    minus each baseline and control: the fixed random vector per task is the control a
+    single-task study reads CORE against), then each other variant of ``x`` (an ablation row)
+    against ``x+core`` (the ablation minus CORE).
 
     Examples:
         >>> default_comparisons(["dp3", "dp3+text", "dp3+core", "mp1+core", "mp1+no_z_goal"])
         [('dp3', 'dp3+core'), ('dp3+text', 'dp3+core'), ('mp1+core', 'mp1+no_z_goal')]
+        >>> default_comparisons(["mp1", "mp1+core", "mp1+random_task_goal"])
+        [('mp1', 'mp1+core'), ('mp1+random_task_goal', 'mp1+core')]
     """
     pairs = []
     for core in [m for m in methods if m.endswith("+core")]:
         base = core[: -len("+core")]
-        refs = (base, f"{base}+text", f"{base}+text_only")
+        refs = (base, f"{base}+text", f"{base}+text_only", f"{base}+random_task_goal")
         pairs += [(ref, core) for ref in refs if ref in methods]
         pairs += [(core, m) for m in methods if m.startswith(f"{base}+") and m not in (core, *refs)]
     return pairs
