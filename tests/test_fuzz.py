@@ -1465,6 +1465,7 @@ def test_cli_arguments(cli_sandbox, argv):
         (["evaluate", "dict.pt", "--episodes", "0"], "episodes"),
         (["study", "--config", "quickstart", "--max-cells", "-1"], "max_cells"),
         (["study", "--config", "quickstart", "--only", "dp9"], "dp9"),
+        (["study", "--config", "quickstart", "--only-settings", "nine"], "nine"),
         (["study", "--config", "metadata.json"], "metadata.json"),
         (["build-prototypes", "--encoder", "garbage.pt"], "garbage.pt"),
         (["build-prototypes", "--encoder", "dict.pt"], "dict.pt"),

@@ -318,6 +318,18 @@ def test_study_end_to_end_resume_and_kill(tmp_path, monkeypatch):
     assert first[0].stat().st_mtime_ns == mtime
     with pytest.raises(ValueError, match="not in the study"):
         run_study(cfg, out, progress=False, only_methods=["dp3"])
+    # a subset of the settings likewise (this study has one, "default")
+    same = run_study(cfg, out, progress=False, only_settings=["default"])
+    assert len(same["cells"]) == 2 and first[0].stat().st_mtime_ns == mtime
+    with pytest.raises(
+        ValueError, match=r"settings \['untrained'\] are not in the study's \['default'\]"
+    ):
+        run_study(cfg, out, progress=False, only_settings=["untrained"])
+    with pytest.raises(ValueError, match="holds no finished cell of study 'tiny'"):
+        run_study(cfg, tmp_path / "empty", progress=False, finished_only=True)
+    assert not (tmp_path / "empty").exists()
+    with pytest.raises(ValueError, match="no finished cell of study 'tiny' among the 0 asked"):
+        run_study(cfg, out, progress=False, finished_only=True, only_methods=[])
     # a report of the finished cells alone runs nothing
     (out / "cells" / "default" / "mp1+core" / "reach-v3" / "seed0" / "result.json").unlink()
     partial = run_study(cfg, out, progress=False, finished_only=True)

@@ -516,6 +516,8 @@ class Study:
         out: the study folder; default: runs/<config name>.
         max_cells: stop after this many cells.
         only: run only these methods' cells.
+        only_settings: run only these settings' cells (e.g. untrained); with --only, the
+            cells of both.
         finished_only: run nothing: report the cells already finished (e.g. while others
             still run).
         device: overrides the config's device (cpu, cuda, cuda:N or mps); a study may resume
@@ -534,6 +536,7 @@ class Study:
     out: str | None = None
     max_cells: int | None = None
     only: list[str] | None = None
+    only_settings: list[str] | None = None
     finished_only: bool = False
     device: str | None = None
     executor: Literal["none", "processes", "local", "slurm"] = "none"
@@ -556,12 +559,17 @@ class Study:
         unknown = sorted(set(self.only or ()) - set(cfg.methods))
         if unknown:  # before run_study creates the study folder
             raise InputError(f"--only: methods {unknown} are not in the study's {cfg.methods}.")
+        names = [setting.name for setting in cfg.settings]
+        unknown = sorted(set(self.only_settings or ()) - set(names))
+        if unknown:
+            raise InputError(f"--only-settings: settings {unknown} are not in the study's {names}.")
         result = run_study(
             cfg,
             out,
             progress=self.progress,
             max_cells=self.max_cells,
             only_methods=self.only,
+            only_settings=self.only_settings,
             executor=self._executor(out),
             finished_only=self.finished_only,
         )

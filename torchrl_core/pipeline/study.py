@@ -920,6 +920,7 @@ def run_study(
     progress: bool = True,
     max_cells: int | None = None,
     only_methods: list[str] | None = None,
+    only_settings: list[str] | None = None,
     executor: Any | None = None,
     finished_only: bool = False,
 ) -> dict[str, Any]:
@@ -938,6 +939,8 @@ def run_study(
         max_cells: stop after this many cells (the finished ones count); ``None``: all.
         only_methods: run only the cells of these methods (the report covers the cells run or
             already finished among them); the config, hence resuming, is unaffected.
+        only_settings: likewise, only the cells of these settings (e.g. an ablation's
+            ``untrained`` row, or one setting run beside another process on the others).
         finished_only: run nothing: the report covers the cells already finished (e.g. while
             other processes or cluster jobs still run the rest).
         executor: ``None`` (default): the cells run one after the other in this process.
@@ -959,6 +962,8 @@ def run_study(
         >>> print(open(out["report"]["report"]).read())  # doctest: +SKIP
     """
     out = Path(out)
+    if finished_only and not (out / "cells").is_dir():  # before the folder is made
+        raise InputError(f"{out} holds no finished cell of study {cfg.name!r}: nothing to report.")
     out.mkdir(parents=True, exist_ok=True)
     config_file, report_dir = _study_files(cfg, out)
     wanted = cfg.to_dict()
@@ -994,10 +999,22 @@ def run_study(
         if unknown:
             raise InputError(f"methods {sorted(unknown)} are not in the study's {cfg.methods}.")
         cells = [c for c in cells if c.method in only_methods]
+    if only_settings is not None:
+        names = [setting.name for setting in cfg.settings]
+        unknown = set(only_settings) - set(names)
+        if unknown:
+            raise InputError(f"settings {sorted(unknown)} are not in the study's {names}.")
+        cells = [c for c in cells if c.setting.name in only_settings]
     todo = cells if max_cells is None else cells[:max_cells]
     if finished_only:
         todo = [c for c in todo if (out / "cells" / c.folder / "result.json").is_file()]
         executor = None
+        if not todo:
+            raise InputError(
+                f"{out} holds no finished cell of study {cfg.name!r} among the {len(cells)} "
+                "asked for: nothing to report (run the study, or restore its kept cells with "
+                "scripts/cell_archive.py restore)."
+            )
     results: list[CellResult] = []
     seconds: dict[str, float] = {}
     start = time.perf_counter()
