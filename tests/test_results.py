@@ -520,3 +520,24 @@ def test_report_lists_requested_comparisons(tmp_path):
     with pytest.raises(ValueError, match="comparison row 'mp1' is not in the results"):
         write_report(rows, tmp_path / "c", title="t", comparisons=[("mp1", "mp1+core [mean]")])
     assert not (tmp_path / "c").exists()
+
+
+def test_group_interval_brackets_the_mean_when_tasks_have_unequal_seeds():
+    """A running study: one task has 3 seeds (30 of 30 episodes), another 1 (0 of 10). The
+    group's mean is the task mean 0.5; the pooled episodes (30 of 40) would put its interval at
+    [0.60, 0.86], away from it. The interval is centred on the mean with the effective episodes
+    T^2 / sum(1/n_t) = 4 / (1/30 + 1/10) = 30: by hand, 0.5 -+ 0.16846."""
+    cells = [_cell("reach", "dp3", s, [], 10, final_episodes=10) for s in range(3)]
+    cells += [_cell("push", "dp3", 0, [], 0, final_episodes=10)]
+    group = summarise(cells)["average"]["dp3"]["final"]
+    assert group["mean"] == pytest.approx(0.5) and group["pooled_rate"] == pytest.approx(0.75)
+    assert (group["ci_low"], group["ci_high"]) == (
+        pytest.approx(0.33154, abs=1e-4),
+        pytest.approx(0.66846, abs=1e-4),
+    )
+    table = R.markdown_tables(summarise(cells), "final")
+    assert "effective number of episodes" in table
+    # equal episodes: the pooled interval, as before
+    even = summarise(cells[:1] + cells[3:])["average"]["dp3"]["final"]
+    assert (even["ci_low"], even["ci_high"]) == pytest.approx(R.wilson_interval(10, 20))
+    assert "effective number" not in R.markdown_tables(summarise(cells[:1] + cells[3:]), "final")

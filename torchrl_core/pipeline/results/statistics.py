@@ -97,16 +97,35 @@ def wilson_interval(successes: int, episodes: int, level: float = 0.95) -> tuple
     )
     if not 0.0 < level < 1.0:
         raise InputError(f"level must be in (0, 1), got {level}")
+    return _wilson(successes / episodes, episodes, level)
+
+
+def _wilson(p: float, n: float, level: float) -> tuple[float, float]:
+    """The Wilson score interval of a rate ``p`` measured on ``n`` (possibly effective,
+    non-integer) episodes."""
     z = float(norm.ppf(0.5 + level / 2.0))
-    n, p = episodes, successes / episodes
     denom = 1.0 + z * z / n
     centre = (p + z * z / (2.0 * n)) / denom
     half = z / denom * math.sqrt(p * (1.0 - p) / n + z * z / (4.0 * n * n))
     # The bounds are exactly 0 (no successes) and 1 (all successes) in theory; set them so
     # that float rounding does not print 100% as 99.99...
-    lo = 0.0 if successes == 0 else max(0.0, centre - half)
-    hi = 1.0 if successes == episodes else min(1.0, centre + half)
+    lo = 0.0 if p == 0.0 else max(0.0, centre - half)
+    hi = 1.0 if p == 1.0 else min(1.0, centre + half)
     return lo, hi
+
+
+def _interval_of_mean(
+    rates: list[float], episodes: list[int], successes: int, level: float
+) -> tuple[float, float]:
+    """A Wilson interval for the mean of ``rates`` (one per task, each measured on its
+    ``episodes``): the pooled episodes' interval when every task has as many episodes (the
+    pooled rate is then the mean); otherwise one centred on the mean with the effective number
+    of episodes ``T^2 / sum(1 / n_t)`` (the binomial variance of an equally weighted mean), so
+    that a task with more seeds so far does not pull the interval away from the mean."""
+    if len(set(episodes)) == 1:
+        return wilson_interval(successes, sum(episodes), level)
+    effective = len(episodes) ** 2 / sum(1.0 / n for n in episodes)
+    return _wilson(statistics.fmean(rates), effective, level)
 
 
 def _aggregate(entries: list[dict[str, Any]], level: float) -> dict[str, Any]:
@@ -130,7 +149,9 @@ def _aggregate(entries: list[dict[str, Any]], level: float) -> dict[str, Any]:
     finals = [e["final"] for e in entries]
     successes = sum(f["successes"] for f in finals)
     episodes = sum(f["episodes"] for f in finals)
-    lo, hi = wilson_interval(successes, episodes, level)
+    lo, hi = _interval_of_mean(
+        [f["mean"] for f in finals], [f["episodes"] for f in finals], successes, level
+    )
     out["final"] = {
         "mean": statistics.fmean(f["mean"] for f in finals),
         "std": statistics.fmean(f["std"] for f in finals),
@@ -157,8 +178,11 @@ def summarise(
 
     Per group and for the average (as in the paper's tables): ``mean`` is the mean over tasks
     of the per-task means and ``std`` the mean over tasks of the per-task stds; the final
-    protocol adds the Wilson interval of all final episodes of the group pooled (equal to a
-    CI on the task mean when every task has the same number of episodes). ``num_tasks`` and
+    protocol adds the Wilson interval of all final episodes of the group pooled when every task
+    has the same number of episodes (it is then a CI on the task mean); when they differ (a
+    study still running, where some tasks have more seeds), a Wilson interval centred on the
+    task mean with the effective number of episodes ``T^2 / sum(1 / n_t)``, so the interval
+    always brackets the mean it is printed beside. ``num_tasks`` and
     ``tasks`` say which tasks a method's group value covers. All rates are in [0, 1].
 
     Raises:
@@ -212,7 +236,9 @@ def summarise(
             mean, std = mean_std(rates)
             successes = sum(c.final["successes"] for c in ordered)
             episodes = sum(c.final["episodes"] for c in ordered)
-            lo, hi = wilson_interval(successes, episodes, level)
+            lo, hi = _interval_of_mean(
+                rates, [c.final["episodes"] for c in ordered], successes, level
+            )
             entry["final"] = {
                 "mean": mean,
                 "std": std,

@@ -220,11 +220,24 @@ def markdown_tables(
         rows2.append(row)
     table2 = _table(header2, rows2)
 
+    # a running study: some tasks have more seeds (episodes) than others for one method
+    uneven = any(
+        len({e[m]["final"]["episodes"] for e in summary["per_task"].values() if m in e}) > 1
+        for m in methods
+    )
     note = (
         "Success rate in %, mean ± sample std over seeds"
         + (
             f", with the {summary['level']:.0%} Wilson interval of all final episodes pooled "
-            "in brackets (it covers episode sampling only, not seed-to-seed variation)"
+            "in brackets (it covers episode sampling only, not seed-to-seed variation"
+            + (
+                "; where a method's tasks have unequal numbers of episodes, as here, its group "
+                "and average intervals are centred on the task mean, with the effective number "
+                "of episodes T^2 / sum(1/n_t)"
+                if uneven
+                else ""
+            )
+            + ")"
             if protocol == "final"
             else f" of each seed's top-{summary['k']} evaluation mean"
         )
