@@ -461,7 +461,7 @@ def test_paired_differences_plot_pairs_each_seed(tmp_path):
     """The paired plot's rows are each task's per-seed differences (same task, same seed), one
     panel per pair; bad pairs are refused before a file is written; a report without pairs
     removes a stale plot."""
-    from torchrl_core.pipeline.results.plots import _seed_differences
+    from torchrl_core.pipeline.results.plots import _bars_and_mean, _seed_differences
 
     rows = [("reach", 0, 5, 8), ("reach", 1, 6, 5), ("push", 0, 2, 3), ("push", 1, 4, 4)]
     cells = [_cell(t, "dp3", s, [], a, final_episodes=10) for t, s, a, _ in rows]
@@ -476,6 +476,11 @@ def test_paired_differences_plot_pairs_each_seed(tmp_path):
     assert _seed_differences(as_cells, "dp3+text", "dp3+core") == {
         "reach-v3": [(0, pytest.approx(-0.1))]
     }
+    # bars (0.1, 0.05) -> mean 0.075, half-width t(0.975, 1) * std / sqrt(2) = 12.7062 * 0.025
+    bars, mean, half = _bars_and_mean(diffs, 0.95)
+    assert bars == pytest.approx([0.1, 0.05]) and mean == pytest.approx(0.075)
+    assert half == pytest.approx(12.7062 * 0.0353553 / 2**0.5, rel=1e-4)
+    assert _bars_and_mean({"reach-v3": [(0, 0.2)]}, 0.95)[2] is None
     one = R.plot_paired_differences(cells, [("dp3", "dp3+core")], tmp_path / "one.png")
     two = R.plot_paired_differences(
         cells, [("dp3", "dp3+core"), ("dp3+text", "dp3+core")], tmp_path / "two.png"

@@ -10,6 +10,8 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from scipy.stats import t as student_t
+
 from torchrl_core.errors import InputError
 from torchrl_core.persistence import atomic_write_bytes
 from torchrl_core.pipeline.results.records import (
@@ -18,7 +20,7 @@ from torchrl_core.pipeline.results.records import (
     _as_cell,
     _task_order,
 )
-from torchrl_core.pipeline.results.statistics import mean_std, paired_difference, summarise
+from torchrl_core.pipeline.results.statistics import mean_std
 from torchrl_core.pipeline.results.tables import _normalise_reference
 
 __all__ = [
@@ -244,6 +246,20 @@ def _seed_differences(
     return {t: sorted(out[t]) for t in sorted(out, key=_task_order)}
 
 
+def _bars_and_mean(
+    by_task: Mapping[str, list[tuple[int, float]]], level: float
+) -> tuple[list[float], float, float | None]:
+    """Each task's mean paired difference (its bar), their mean over tasks and the Student-t
+    half-width over tasks (``None`` for one task). The mean is of the bars (seeds paired), so
+    the last row summarises the rows above it even while one method has more seeds."""
+    bars = [statistics.fmean(d for _, d in pairs) for pairs in by_task.values()]
+    mean = statistics.fmean(bars)
+    if len(bars) < 2:
+        return bars, mean, None
+    half = student_t.ppf(0.5 + level / 2, len(bars) - 1) * statistics.stdev(bars)
+    return bars, mean, half / math.sqrt(len(bars))
+
+
 def plot_paired_differences(
     cells: Iterable[CellResult | Mapping[str, Any]],
     pairs: Sequence[tuple[str, str]],
@@ -253,8 +269,8 @@ def plot_paired_differences(
 ) -> Path:
     """The paired comparisons as a picture: one panel per pair ``(a, b)``, one row per task,
     each seed's final-checkpoint difference ``b - a`` (same task, same seed) as a dot, their
-    mean as a bar, and a last row with the mean over tasks and its Student-t interval
-    (:func:`paired_difference`). A reader sees at once whether a mean difference comes from
+    mean as a bar, and a last row with the mean of the bars over tasks and its Student-t
+    interval over tasks (:func:`paired_difference`'s, on the seeds both methods have). A reader sees at once whether a mean difference comes from
     every task or from a few, and how far one seed moves it. Written atomically as PNG.
 
     Args:
@@ -292,7 +308,6 @@ def plot_paired_differences(
         if not by_task:
             raise InputError(f"methods {a!r} and {b!r} share no (task, seed) cell to pair")
         panels.append((a, b, by_task))
-    summary = summarise(cell_list, level=level)
     rows = max(len(by_task) for _, _, by_task in panels) + 1
     fig = Figure(figsize=(4.2 * len(panels), 1.3 + 0.32 * rows))
     FigureCanvasAgg(fig)
@@ -304,13 +319,13 @@ def plot_paired_differences(
             ax.barh(y, statistics.fmean(diffs), color="C0", alpha=0.35)
             for seed, d in by_task[task]:
                 ax.plot(100 * d, y, "o", color=f"C{1 + seed % 9}", markersize=3.5)
-        d = paired_difference(summary, a, b, level=level)
+        bars, mean, half = _bars_and_mean(by_task, level)
         y = len(tasks)
-        ax.plot(100 * d["mean"], y, "D", color="black", markersize=5)
-        if d["ci_low"] is not None:
-            ax.hlines(y, 100 * d["ci_low"], 100 * d["ci_high"], color="black", linewidth=1.2)
+        ax.plot(100 * mean, y, "D", color="black", markersize=5)
+        if half is not None:
+            ax.hlines(y, 100 * (mean - half), 100 * (mean + half), color="black", linewidth=1.2)
         ax.axvline(0, color="black", linewidth=0.8)
-        labels = [t.removesuffix("-v3") for t in tasks] + [f"mean of {d['num_tasks']}"]
+        labels = [t.removesuffix("-v3") for t in tasks] + [f"mean of {len(bars)}"]
         ax.set_yticks(range(len(labels)), labels, fontsize=7)
         ax.invert_yaxis()
         ax.set_title(f"{b} − {a}", fontsize=9)
