@@ -85,7 +85,9 @@ def table(
             row = " | ".join(
                 f"{sum(finals[t, m, s] for t in done) / len(done):.1f}" for m in methods
             )
-            lines.append(f"| **mean, seed {s} ({len(done)} tasks)** | {row} |")
+            lines.append(
+                f"| **mean, seed {s} ({len(done)} task{'s' * (len(done) != 1)})** | {row} |"
+            )
     return "\n".join(lines)
 
 
