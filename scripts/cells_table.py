@@ -76,11 +76,8 @@ def table(
         for t in tasks
     ]
     # a seed's mean only over the tasks where every listed method has that seed: a fair comparison
-    means = []
     for s in seeds:
         done = [t for t in tasks if all((t, m, s) in finals for m in methods)]
-        means.append((s, done))
-    for s, done in means:
         if done:
             row = " | ".join(
                 f"{sum(finals[t, m, s] for t in done) / len(done):.1f}" for m in methods

@@ -962,7 +962,20 @@ def run_study(
         >>> print(open(out["report"]["report"]).read())  # doctest: +SKIP
     """
     out = Path(out)
-    if finished_only and not (out / "cells").is_dir():  # before the folder is made
+    # bad input is refused before the folder is made
+    cells = study_cells(cfg)
+    if only_methods is not None:
+        unknown = set(only_methods) - set(cfg.methods)
+        if unknown:
+            raise InputError(f"methods {sorted(unknown)} are not in the study's {cfg.methods}.")
+        cells = [c for c in cells if c.method in only_methods]
+    if only_settings is not None:
+        names = [setting.name for setting in cfg.settings]
+        unknown = set(only_settings) - set(names)
+        if unknown:
+            raise InputError(f"settings {sorted(unknown)} are not in the study's {names}.")
+        cells = [c for c in cells if c.setting.name in only_settings]
+    if finished_only and not (out / "cells").is_dir():
         raise InputError(f"{out} holds no finished cell of study {cfg.name!r}: nothing to report.")
     out.mkdir(parents=True, exist_ok=True)
     config_file, report_dir = _study_files(cfg, out)
@@ -993,18 +1006,6 @@ def run_study(
     else:
         atomic_write_text(config_file, json.dumps(wanted, indent=2))
     runner = _Runner(cfg, out, progress)
-    cells = study_cells(cfg)
-    if only_methods is not None:
-        unknown = set(only_methods) - set(cfg.methods)
-        if unknown:
-            raise InputError(f"methods {sorted(unknown)} are not in the study's {cfg.methods}.")
-        cells = [c for c in cells if c.method in only_methods]
-    if only_settings is not None:
-        names = [setting.name for setting in cfg.settings]
-        unknown = set(only_settings) - set(names)
-        if unknown:
-            raise InputError(f"settings {sorted(unknown)} are not in the study's {names}.")
-        cells = [c for c in cells if c.setting.name in only_settings]
     todo = cells if max_cells is None else cells[:max_cells]
     if finished_only:
         todo = [c for c in todo if (out / "cells" / c.folder / "result.json").is_file()]

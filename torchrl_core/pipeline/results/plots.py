@@ -10,8 +10,6 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from scipy.stats import t as student_t
-
 from torchrl_core.errors import InputError
 from torchrl_core.persistence import atomic_write_bytes
 from torchrl_core.pipeline.results.records import (
@@ -20,7 +18,7 @@ from torchrl_core.pipeline.results.records import (
     _as_cell,
     _task_order,
 )
-from torchrl_core.pipeline.results.statistics import mean_std
+from torchrl_core.pipeline.results.statistics import _t_half_width, mean_std
 from torchrl_core.pipeline.results.tables import _normalise_reference
 
 __all__ = [
@@ -253,11 +251,7 @@ def _bars_and_mean(
     half-width over tasks (``None`` for one task). The mean is of the bars (seeds paired), so
     the last row summarises the rows above it even while one method has more seeds."""
     bars = [statistics.fmean(d for _, d in pairs) for pairs in by_task.values()]
-    mean = statistics.fmean(bars)
-    if len(bars) < 2:
-        return bars, mean, None
-    half = student_t.ppf(0.5 + level / 2, len(bars) - 1) * statistics.stdev(bars)
-    return bars, mean, half / math.sqrt(len(bars))
+    return bars, statistics.fmean(bars), _t_half_width(bars, level)
 
 
 def plot_paired_differences(

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 import statistics
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 from scipy.stats import norm
@@ -276,6 +276,19 @@ def summarise(
     }
 
 
+def _t_half_width(values: Sequence[float], level: float = 0.95) -> float | None:
+    """Half-width of the Student-t interval of the mean of ``values`` (``None`` for one value).
+
+    Examples:
+        >>> round(_t_half_width([0.3, -0.1, 0.1]), 4)  # t(0.975, 2) * 0.2 / sqrt(3)
+        0.4968
+    """
+    if len(values) < 2:
+        return None
+    scale = statistics.stdev(values) / math.sqrt(len(values))
+    return float(student_t.ppf(0.5 + level / 2, len(values) - 1)) * scale
+
+
 def paired_difference(
     summary: Mapping[str, Any], a: str, b: str, *, level: float = 0.95
 ) -> dict[str, Any]:
@@ -315,10 +328,8 @@ def paired_difference(
         raise InputError(f"methods {a!r} and {b!r} share no task")
     diffs = list(per_task.values())
     mean = statistics.fmean(diffs)
-    lo = hi = None
-    if len(diffs) > 1:
-        half = student_t.ppf(0.5 + level / 2, len(diffs) - 1) * statistics.stdev(diffs)
-        lo, hi = mean - half / math.sqrt(len(diffs)), mean + half / math.sqrt(len(diffs))
+    half = _t_half_width(diffs, level)
+    lo, hi = (None, None) if half is None else (mean - half, mean + half)
     return {
         "a": a,
         "b": b,
