@@ -138,3 +138,52 @@ def test_results_pages_status_tables_are_current():
     for page in pages:
         text = page.read_text()
         assert table_script.updated_page(text) == text, f"{page} is stale: run --update on it"
+
+
+def _fake_encoder(runs: Path, key: str, seed: int, offset: float = 0.0) -> Path:
+    """A finished encoder folder as the study writes it: self-checksummed weights and config."""
+    import torch
+
+    from torchrl_core.persistence import save_artifact
+
+    path = runs / "encoders" / key / f"seed{seed}" / "encoder"
+    weights = {"w": torch.arange(4.0) + seed + offset}
+    return save_artifact(path, {"width": 4}, format="demo", version=1, tensors=weights)
+
+
+def test_encoders_survive_a_round_trip_and_damage_is_refused(tmp_path, capsys):
+    archive = _archive_module()
+    runs, kept, cells = tmp_path / "runs", tmp_path / "kept", tmp_path / "cells"
+    (runs / "cells").mkdir(parents=True)
+    cells.mkdir()
+    first = _fake_encoder(runs, "abc", 0)
+    _fake_encoder(runs, "abc", 1)
+    (first.parent / "checkpoint").mkdir()  # an unfinished encoder's checkpoint is not kept
+    save = ["save", "--runs", str(runs), "--archive", str(cells), "--encoders", str(kept)]
+    assert archive.main(save) == 0
+    assert "2 encoders copied" in capsys.readouterr().out
+    assert sorted(p.name for p in (kept / "abc" / "seed0" / "encoder").iterdir()) == [
+        "config.json",
+        "model.safetensors",
+    ]
+    fresh = tmp_path / "fresh"
+    restore = ["restore", "--runs", str(fresh), "--archive", str(cells), "--encoders", str(kept)]
+    assert archive.main(restore) == 0
+    for seed in (0, 1):
+        rel = Path("abc") / f"seed{seed}" / "encoder" / "model.safetensors"
+        assert (fresh / "encoders" / rel).read_bytes() == (runs / "encoders" / rel).read_bytes()
+    capsys.readouterr()
+    assert archive.main(restore) == 0  # both already there, byte for byte
+    assert "0 encoders copied" in capsys.readouterr().out
+    # a damaged kept encoder is refused before it reaches a study folder
+    weights = kept / "abc" / "seed1" / "encoder" / "model.safetensors"
+    good = weights.read_bytes()
+    weights.write_bytes(good[:-1] + bytes([good[-1] ^ 1]))
+    with pytest.raises(Exception, match="checksum"):
+        archive.main(["restore", "--runs", str(tmp_path / "other"), *restore[3:]])
+    weights.write_bytes(good)
+    # another run's encoder under the same key is reported and left alone
+    _fake_encoder(fresh, "abc", 1, offset=0.5)
+    assert archive.main(["save", "--runs", str(fresh), *save[3:]]) == 1
+    assert "conflict (left alone): encoder abc/seed1/encoder" in capsys.readouterr().err
+    assert (kept / "abc" / "seed1" / "encoder" / "model.safetensors").read_bytes() == good
