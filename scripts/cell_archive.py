@@ -10,10 +10,10 @@ fingerprint when it reads it.
 
 With ``--encoders DIR`` the study's finished Stage-I encoders are kept too
 (``RUNS/encoders/<key>/seed<k>/encoder``: weights and a self-checksummed ``config.json``, under
-the same key, which holds the demo and Stage-I settings). Retraining one gives the same weights
-(Stage I is seeded and runs on one thread), so this only saves time: worth it where an encoder
-takes long to train (VIP or CORE on pixels and point clouds, 10-30 minutes each on this machine),
-not on state (under a minute). A restored encoder is checked against its checksums first and
+the same key, which holds the demo and Stage-I settings). It saves the time of training it again
+where that is long (VIP or CORE on pixels and point clouds, 10-30 minutes each on this machine;
+state encoders take under a minute), and makes every cell of a seed, whichever machine ran it,
+read the same encoder. A restored encoder is checked against its checksums first and
 appears in one step (its ``config.json``, which the runner takes as "finished", with it).
 
 Usage:

@@ -187,3 +187,15 @@ def test_encoders_survive_a_round_trip_and_damage_is_refused(tmp_path, capsys):
     assert archive.main(["save", "--runs", str(fresh), *save[3:]]) == 1
     assert "conflict (left alone): encoder abc/seed1/encoder" in capsys.readouterr().err
     assert (kept / "abc" / "seed1" / "encoder" / "model.safetensors").read_bytes() == good
+
+
+def test_kept_encoders_match_their_checksums():
+    archive = _archive_module()
+    kept = sorted((ROOT / "docs" / "results").glob("*/encoders/*/seed*/encoder/config.json"))
+    for config in kept:
+        archive._check_encoder(config.parent)  # raises on a damaged or hand-edited file
+    for config in kept:  # only finished encoders are kept: weights and their config, nothing else
+        assert sorted(p.name for p in config.parent.iterdir()) == [
+            "config.json",
+            "model.safetensors",
+        ]
