@@ -95,7 +95,7 @@ BLOCK = re.compile(r"(<!-- cells_table: (\S+) (\S+) -->\n)(.*?)(<!-- /cells_tabl
 def config_table(config: str, cells: Path, methods: list[str] | None = None) -> str:
     """The table of ``cells`` in the order of the study ``config`` (its tasks, seeds, methods)."""
     cfg = load_study_config(config)
-    tasks, seeds = list(cfg.tasks), list(cfg.seeds)
+    tasks, seeds = cfg.policy_tasks, list(cfg.seeds)
     finals = {k: v for k, v in _finals(cells).items() if k[0] in tasks and k[2] in seeds}
     ran = {m for _, m, _ in finals}
     return table(finals, methods or [m for m in cfg.methods if m in ran], tasks, seeds)

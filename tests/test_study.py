@@ -218,8 +218,8 @@ def test_headline_ablations_reuse_the_headline_cells(tmp_path):
     (head, abl, nd), prints = _fingerprints(
         tmp_path, "headline_state", "headline_ablations", "headline_num_demos"
     )
-    for cfg in (abl, nd):
-        assert cfg.tasks == head.tasks or set(cfg.tasks) < set(head.tasks)
+    for cfg in (abl, nd):  # the same tasks, so the same Stage-I encoders
+        assert cfg.tasks == head.tasks
         shared = set(prints[cfg.name]) & set(prints["headline_state"])
         assert all(prints[cfg.name][f] == prints["headline_state"][f] for f in shared), cfg.name
     reused = {
@@ -235,6 +235,10 @@ def test_headline_ablations_reuse_the_headline_cells(tmp_path):
     # Figure 5: the 50-demo row and MP1 alone are the headline's, 4 other counts are new
     new = set(prints["headline_num_demos"]) - set(prints[head.name])
     assert len(new) == 4 * 2 * 3 and all(f.startswith("af") for f in new)
+    assert {f.split("/")[2] for f in prints["headline_num_demos"]} == {
+        "pick-place-wall-v3",
+        "shelf-place-v3",
+    }
     assert len(set(prints["headline_ablations"].values())) == len(prints["headline_ablations"])
 
 
@@ -482,3 +486,44 @@ def test_image_methods_read_pixels_in_a_point_cloud_study():
         StudyConfig(name="x", tasks=["reach"], methods=["dp"], obs="rgb")
     pixels_only = StudyConfig(name="px", tasks=["reach"], methods=["dp", "dp+core"], obs="pixels")
     assert {pixels_only.method_obs(m) for m in pixels_only.methods} == {"pixels"}
+
+
+def test_an_encoder_trained_on_other_tasks_is_refused(tmp_path):
+    from torchrl_core.persistence import ARTIFACT_CONFIG, atomic_write_text
+    from torchrl_core.pipeline.study import _key
+
+    cfg = StudyConfig(**(TINY | {"tasks": ["reach", "push"], "methods": ["mp1+core"]}))
+    runner = _Runner(cfg, tmp_path, progress=False)
+    setting, demos = cfg.settings[0], tmp_path / "demos" / "abc"
+    s1 = runner.stage1_settings(setting, 0)
+    path = tmp_path / "encoders" / _key(demos.name, s1) / "seed0" / "encoder"
+    record = {"extra": {"stage1": {"tasks": ["push-v3", "reach-v3"]}}}
+    atomic_write_text(path / ARTIFACT_CONFIG, json.dumps(record))
+    assert runner.encoder(setting, 0, demos) == (path, 0.0)  # same tasks: read as it is
+    record["extra"]["stage1"]["tasks"] = ["reach-v3"]  # e.g. a study of one of the two tasks
+    atomic_write_text(path / ARTIFACT_CONFIG, json.dumps(record))
+    with pytest.raises(ValueError, match=r"trained on the tasks \['reach-v3'\].*another folder"):
+        runner.encoder(setting, 0, demos)
+
+
+def test_cell_tasks_run_some_tasks_cells_on_the_whole_studys_encoders(tmp_path):
+    cfg = StudyConfig(**(TINY | {"tasks": ["reach", "push", "drawer-open"]}), cell_tasks=["push"])
+    assert {tuple(c.tasks) for c in study_cells(cfg)} == {("push-v3",)}
+    runner = _Runner(cfg, tmp_path, progress=False)
+    whole = _Runner(StudyConfig(**(TINY | {"tasks": cfg.tasks})), tmp_path, progress=False)
+    cell = study_cells(cfg)[-1]  # the same experiment as the whole study's cell of that task
+    assert runner.cell_fingerprint(cell) == whole.cell_fingerprint(cell)
+    assert cfg.policy_tasks == ["push-v3"] and cfg.tasks == [
+        "reach-v3",
+        "push-v3",
+        "drawer-open-v3",
+    ]
+    bad = [
+        ({"cell_tasks": ["pick-place"]}, r"\['pick-place-v3'\] are not"),
+        ({"cell_tasks": []}, "distinct tasks"),
+        ({"cell_tasks": ["push", "push-v3"]}, "distinct tasks"),
+        ({"cell_tasks": ["push"], "multi_task": True}, "single-task setting"),
+    ]
+    for extra, match in bad:
+        with pytest.raises(ValueError, match=match):
+            StudyConfig(**(TINY | {"tasks": ["reach", "push"]} | extra))

@@ -267,6 +267,11 @@ class StudyConfig:
             depend on it, so, like ``final_backend``, it is not part of a study's identity
             (:mod:`~torchrl_core.data.generation`).
         multi_task: one policy over all tasks per (method, seed) instead of one per task.
+        cell_tasks: single-task studies only: run the cells of these of :attr:`tasks` only
+            (default: all). Stage I and II still read the demos of every task of :attr:`tasks`,
+            so a study of a few tasks (Figure 5 on two of the headline's ten) trains the same
+            encoders as the study it reuses cells from, rather than encoders that saw only its
+            few tasks.
         task_identity: whether every policy, the backbone alone included, reads the one-hot of
             its task (:attr:`~torchrl_core.pipeline.PolicyConfig.task_identity`). Defaults to
             ``multi_task``: in a multi-task study it is what keeps a goal method from winning
@@ -317,6 +322,7 @@ class StudyConfig:
     final_videos: int = 1
     demo_backend: str = "processes"
     multi_task: bool = False
+    cell_tasks: list[str] | None = None
     task_identity: bool | None = None
     paired_statistics: bool = False
     settings: list[StudySetting] = field(default_factory=lambda: [StudySetting()])
@@ -418,11 +424,35 @@ class StudyConfig:
                     "demos.goal_visible (18, or 21 with the goal position), so that the goal "
                     "setting and the observation agree."
                 )
+        self._check_cell_tasks()
         if self.paired_statistics and len(self.seeds) < 2:
             raise InputError(
                 f"paired_statistics needs >= 2 seeds (the seed-to-seed variance is what its "
                 f"intervals and power estimate read), got seeds {self.seeds}."
             )
+
+    def _check_cell_tasks(self) -> None:
+        if self.cell_tasks is None:
+            return
+        if self.multi_task:
+            raise InputError(
+                "cell_tasks is a single-task setting (the cells of some tasks only); a "
+                "multi-task study's one cell trains on all its tasks: drop cell_tasks or set "
+                "multi_task: false."
+            )
+        cell_tasks = [resolve_task_name(t) for t in self.cell_tasks]
+        outside = [t for t in cell_tasks if t not in self.tasks]
+        if not cell_tasks or outside or len(set(cell_tasks)) != len(cell_tasks):
+            raise InputError(
+                f"cell_tasks must be distinct tasks of the study's tasks {self.tasks}, got "
+                f"{list(self.cell_tasks)}" + (f" ({outside} are not)." if outside else ".")
+            )
+        self.cell_tasks = [t for t in self.tasks if t in cell_tasks]  # the study's order
+
+    @property
+    def policy_tasks(self) -> list[str]:
+        """The tasks whose cells run: :attr:`cell_tasks`, else :attr:`tasks`."""
+        return list(self.cell_tasks or self.tasks)
 
     def method_obs(self, method: str) -> str:
         """The observation of ``method``'s cells: the study's :attr:`obs` where its backbone
@@ -546,7 +576,7 @@ class StudyCell:
 
 def study_cells(cfg: StudyConfig) -> list[StudyCell]:
     """The cells of a study, in run order (settings, seeds, task sets, methods)."""
-    task_sets = [cfg.tasks] if cfg.multi_task else [[t] for t in cfg.tasks]
+    task_sets = [cfg.tasks] if cfg.multi_task else [[t] for t in cfg.policy_tasks]
     return [
         StudyCell(setting, method, tasks, seed)
         for setting in cfg.settings
@@ -658,6 +688,7 @@ class _Runner:
         folder = self.out / "encoders" / _key(demos.name, s1) / f"seed{seed}"
         path = folder / "encoder"
         if (path / ARTIFACT_CONFIG).is_file():
+            self._check_encoder_tasks(path)
             return path, 0.0
         start = time.perf_counter()
         s1 = dict(s1)
@@ -677,6 +708,25 @@ class _Runner:
                 progress=self.progress,
             )
         return path, time.perf_counter() - start
+
+    def _check_encoder_tasks(self, path: Path) -> None:
+        """Refuses a finished encoder trained on other tasks than this study's Stage I would be.
+
+        An encoder's folder is keyed by its demo and Stage-I settings, not by the task list
+        (every study sharing a folder so far has the same tasks); a study sharing the folder
+        with another task list, e.g. ``--set tasks=[...]``, would otherwise read it."""
+        record = json.loads((path / ARTIFACT_CONFIG).read_text(encoding="utf-8"))
+        extra = record.get("extra") if isinstance(record.get("extra"), dict) else {}
+        trained = (extra.get("stage1") or {}).get("tasks")
+        if trained is None:  # an encoder that does not say: nothing to compare
+            return
+        wanted = sorted(resolve_task_name(t) for t in self.cfg.tasks)
+        if sorted(resolve_task_name(t) for t in trained) != wanted:
+            raise InputError(
+                f"the Stage-I encoder at {path} was trained on the tasks {sorted(trained)}, but "
+                f"study {self.cfg.name!r} trains its Stage I on {wanted}; run this study in "
+                "another folder (--out)."
+            )
 
     def _untrained_encoder(
         self, s1: dict[str, Any], demos: Path, path: Path, state_dim: int
@@ -1044,7 +1094,7 @@ def run_study(
         paper_reference=cfg.paper_reference,
         extra_markdown=report_header(
             cfg.description,
-            f"- cells: {len(todo)} of {len(cells)}; tasks: {', '.join(cfg.tasks)}; methods: "
+            f"- cells: {len(todo)} of {len(cells)}; tasks: {_tasks_line(cfg)}; methods: "
             f"{', '.join(cfg.methods)}; seeds: {cfg.seeds}; observation: {cfg.obs}",
             device=cfg.device,
             seconds=seconds,
@@ -1152,6 +1202,13 @@ def _field_default(name: str) -> Any:
                 return json.loads(json.dumps(f.default_factory()))
             return None if f.default is dataclasses.MISSING else f.default
     return None
+
+
+def _tasks_line(cfg: StudyConfig) -> str:
+    tasks = ", ".join(cfg.tasks)
+    if cfg.cell_tasks:  # Stage I and II read every task's demos, the cells run on these
+        return f"{tasks} (Stage I and II), cells on {', '.join(cfg.cell_tasks)}"
+    return tasks
 
 
 def _study_files(cfg: StudyConfig, out: Path) -> tuple[Path, Path]:
