@@ -401,6 +401,14 @@ def test_ablation_shares_the_main_study_folder(tmp_path):
     with pytest.raises(ValueError, match="other settings"):
         run_study(other, out, progress=False)
 
+    # the same cell in a study of more tasks: same fingerprint, but its Stage I would see other
+    # tasks' demos too, so the kept cell (made with a reach-only encoder) is not its
+    assert json.loads(baseline.read_text())["stage1_tasks"] == ["reach-v3"]
+    wider = StudyConfig(**(TINY | {"tasks": ["reach", "push"], "methods": ["mp1+core"]}))
+    runner = _Runner(wider, out, progress=False)
+    with pytest.raises(ValueError, match=r"encoder trained on the tasks \['reach-v3'\]"):
+        runner.run_cell(study_cells(wider)[0])
+
 
 def test_cli_study(tmp_path, capsys):
     config = tmp_path / "tiny.json"

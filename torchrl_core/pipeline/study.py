@@ -821,6 +821,13 @@ class _Runner:
                 f"{self.cfg.name!r} asks for in cell {cell.folder}; run this study in another "
                 "folder (--out)."
             )
+        trained = record.get("stage1_tasks")  # absent in cells written before 2026-12-24
+        if trained is not None and sorted(trained) != sorted(self.cfg.tasks):
+            raise InputError(
+                f"{result_file} was made with a Stage-I encoder trained on the tasks "
+                f"{sorted(trained)}, but study {self.cfg.name!r} trains its Stage I on "
+                f"{sorted(self.cfg.tasks)}; run this study in another folder (--out)."
+            )
         method = cell.report_method(len(self.cfg.settings))
         return [
             dataclasses.replace(CellResult.from_dict(r), method=method) for r in record["cells"]
@@ -890,6 +897,8 @@ class _Runner:
             },
             "cells": [c.to_dict() for c in cells],
             "fingerprint": fingerprint,
+            # what the fingerprint leaves out: the tasks the cell's encoder was trained on
+            **({"stage1_tasks": list(self.cfg.tasks)} if encoder is not None else {}),
             "seconds": {k: round(v, 1) for k, v in timings.items()},
             "train_iterations_per_second": round(trained.iterations_per_second, 2),
             **({"evaluation_faults": eval_faults} if eval_faults else {}),
