@@ -712,9 +712,9 @@ class _Runner:
     def _check_encoder_tasks(self, path: Path) -> None:
         """Refuses a finished encoder trained on other tasks than this study's Stage I would be.
 
-        An encoder's folder is keyed by its demo and Stage-I settings, not by the task list
-        (every study sharing a folder so far has the same tasks); a study sharing the folder
-        with another task list, e.g. ``--set tasks=[...]``, would otherwise read it."""
+        An encoder's folder is keyed by its demo and Stage-I settings, not by the task list,
+        so a study sharing the folder with another task list (``--set tasks=[...]``, or a
+        one-task ablation beside a ten-task study) would otherwise read it."""
         record = json.loads((path / ARTIFACT_CONFIG).read_text(encoding="utf-8"))
         extra = record.get("extra") if isinstance(record.get("extra"), dict) else {}
         trained = (extra.get("stage1") or {}).get("tasks")
